@@ -1,0 +1,40 @@
+"""Kinematic bounds of a move: velocity, acceleration, jerk and snap, all SI and positive."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from dmcd.errors import PlanningError
+
+FIELDS = ("vmax", "amax", "jmax", "smax")
+
+
+def check_finite(name: str, value: float) -> float:
+    """Return ``value`` as a float, or raise a PlanningError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise PlanningError(f"{name} must be a real number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise PlanningError(f"{name} must be finite, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True, slots=True)
+class Limits:
+    """Bounds |v| <= vmax (m/s), |a| <= amax (m/s^2), |j| <= jmax (m/s^3), |s| <= smax (m/s^4)."""
+
+    vmax: float
+    amax: float
+    jmax: float
+    smax: float
+
+    def __post_init__(self) -> None:
+        for name in FIELDS:
+            value = check_finite(name, getattr(self, name))
+            if not value > 0.0:
+                raise PlanningError(f"{name} must be positive and finite, got {value!r}")
+            object.__setattr__(self, name, value)
+
+    def as_tuple(self) -> tuple[float, float, float, float]:
+        return (self.vmax, self.amax, self.jmax, self.smax)
