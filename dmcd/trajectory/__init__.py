@@ -2,6 +2,18 @@
 
 from dmcd.trajectory.limits import Limits
 from dmcd.trajectory.planner import PROFILES, plan
+from dmcd.trajectory.reference import FUNCTIONS, SIGNALS, Reference, make_reference
 from dmcd.trajectory.segments import Segment, State, Trajectory
 
-__all__ = ["PROFILES", "Limits", "Segment", "State", "Trajectory", "plan"]
+__all__ = [
+    "FUNCTIONS",
+    "PROFILES",
+    "SIGNALS",
+    "Limits",
+    "Reference",
+    "Segment",
+    "State",
+    "Trajectory",
+    "make_reference",
+    "plan",
+]
