@@ -90,6 +90,7 @@ class Trajectory:
         t = 0.0
         segs: list[Segment] = []
         for snap, duration in merge_pieces(pieces):
+            snap += 0.0  # a mirrored zero (-0.0) reads as 0.0 in JSON and CSV
             segs.append(Segment(t, duration, snap, x, v, a, j))
             x, v, a, j = advance(x, v, a, j, snap, duration)
             t += duration
