@@ -141,3 +141,33 @@ def test_sampling_is_plain_floats() -> None:
     assert type(traj.sample_snap(0.1)) is float
     assert traj.sample_snap(0.01) == 0.1
     assert traj.sample_snap(-0.1) == 0.0
+
+
+def _touching_range(lim: Limits) -> tuple[float, float]:
+    """Distances (m) whose optimum touches v̂ at the midpoint without a cruise."""
+    from dmcd.trajectory.optimal import _Half
+
+    half = _Half(*lim.as_tuple())
+    p_v = half.solve(1, lim.vmax, 0.0)
+    x_entry = half.end(p_v, 0.0)[0]
+    x_exit = 0.5 * lim.vmax * seed_times(math.inf, *lim.as_tuple()).accel_time
+    return 2.0 * x_entry, 2.0 * x_exit
+
+
+@settings(max_examples=300, derandomize=True, deadline=None)
+@given(v=log_ratio, a=log_ratio, j=log_ratio, s=log_ratio,
+       w=st.floats(min_value=0.0, max_value=1.0), negative=st.booleans())
+def test_velocity_touching_moves(
+    v: float, a: float, j: float, s: float, w: float, negative: bool
+) -> None:
+    """The rare family between no cruise and cruise, sampled on purpose."""
+    lim = Limits(v, a, j, s)
+    lo, hi = _touching_range(lim)
+    assume(hi > lo)
+    length = lo + w * (hi - lo)
+    x1 = -length if negative else length
+    traj = plan(0.0, x1, lim)
+    check_trajectory(traj, 0.0, x1, lim)
+    assert traj.duration <= plan(0.0, x1, lim, "seed").duration * (1.0 + 1e-12)
+    peak_v = abs(traj.sample(0.5 * traj.duration)[1])  # at the midpoint
+    assert peak_v == pytest.approx(v, rel=1e-9)  # it does touch v̂

@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 
 from dmcd.trajectory.roots import solve_increasing
-from dmcd.trajectory.seed_profile import accel_pieces, seed_times
+from dmcd.trajectory.seed_profile import SeedTimes, accel_pieces, seed_times
 from dmcd.trajectory.segments import advance
 
 Pieces = list[tuple[float, float]]
@@ -166,13 +166,85 @@ def optimal_pieces(distance: float, vmax: float, amax: float, jmax: float, smax:
                 x, v, a, j = advance(x, v, a, j, snap, dt)
             first = [*acc, (0.0, max(target - x, 0.0) / v)]
         else:
-            first = _touching(half, target, st.t_d)
+            first = _touching(half, target, st)
     full = first + [(-s, d) for s, d in reversed(first)]
     return [(sign * s, d) for s, d in full]
 
 
-def _touching(half: _Half, target: float, r3_exit: float) -> Pieces:
-    """The family with v(τ) = v̂ at the midpoint: r3 from the position, p from the velocity."""
+def _touching(half: _Half, target: float, st: SeedTimes) -> Pieces:
+    """The family with v(τ) = v̂ at the midpoint: (p, r3) from the position and velocity.
+
+    Newton on the two end conditions, started on the line between the family's ends (the
+    no-cruise move that first touches v̂, and the nested profile at v̂); nested 1-D solves
+    are the fallback when Newton leaves the family or stalls.
+    """
+    vmax = half.v
+    r3_exit = st.t_d
+    p_exit = 2.0 * st.t_d + st.t_j + st.t_a
+    p_entry = half.solve(1, vmax, 0.0)
+    x_entry = half.end(p_entry, 0.0)[0]
+    x_exit = 0.5 * vmax * st.accel_time
+    w = (target - x_entry) / (x_exit - x_entry) if x_exit > x_entry else 0.5
+    w = min(max(w, 0.0), 1.0)
+    found = _newton2(half, target, p_entry + w * (p_exit - p_entry), w * r3_exit, r3_exit)
+    if found is None:
+        found = _nested(half, target, r3_exit)
+    return half.pieces(*found)
+
+
+def _in_family(half: _Half, p: float, r3: float, r3_exit: float) -> bool:
+    """True when (p, r3) is a valid member: the lobe ends on its up-ramp, no negative hold."""
+    if not (p > 0.0 and 0.0 <= r3 <= r3_exit * (1.0 + 1e-12)):
+        return False
+    r1, h1, _ha, r2, _h2 = half.times(p, r3)
+    area = r1 * (r1 + h1)
+    rj = half.rj
+    raw_h2 = (area - 0.5 * rj * rj - rj * r3 + 0.5 * r3 * r3) / rj if r2 >= rj else 0.0
+    return r2 >= r3 * (1.0 - 1e-12) and raw_h2 >= -1e-12 * (p + r3)
+
+
+def _newton2(
+    half: _Half, target: float, p: float, r3: float, r3_exit: float
+) -> tuple[float, float] | None:
+    """Solve x(p, r3) = target, v(p, r3) = v̂ by Newton with a forward-difference Jacobian."""
+    vmax = half.v
+    scale_p = max(p, 1e-300)
+    scale_r = max(r3_exit, 1e-300)
+    for _ in range(30):
+        x, v = half.end(p, r3)
+        gx = x / target - 1.0
+        gv = v / vmax - 1.0
+        if abs(gx) <= 1e-14 and abs(gv) <= 1e-14:
+            return (p, r3) if _in_family(half, p, r3, r3_exit) else None
+        dp = 1e-7 * scale_p
+        dr = 1e-7 * scale_r if r3 + 1e-7 * scale_r <= r3_exit else -1e-7 * scale_r
+        xp, vp = half.end(p + dp, r3)
+        xr, vr = half.end(p, r3 + dr)
+        a11 = (xp - x) / (target * dp)
+        a21 = (vp - v) / (vmax * dp)
+        a12 = (xr - x) / (target * dr)
+        a22 = (vr - v) / (vmax * dr)
+        det = a11 * a22 - a12 * a21
+        if det == 0.0 or not math.isfinite(det):
+            return None
+        step_p = (gx * a22 - gv * a12) / det
+        step_r = (gv * a11 - gx * a21) / det
+        # damp so that the iterate stays in p > 0, 0 <= r3 <= r3_exit
+        k = 1.0
+        if p - step_p <= 0.0:
+            k = min(k, 0.5 * p / step_p)
+        if r3 - step_r < 0.0:
+            k = min(k, r3 / step_r) if step_r > 0.0 else k
+        if r3 - step_r > r3_exit:
+            k = min(k, (r3 - r3_exit) / step_r) if step_r < 0.0 else k
+        p -= k * step_p
+        r3 -= k * step_r
+        r3 = min(max(r3, 0.0), r3_exit)
+    return None
+
+
+def _nested(half: _Half, target: float, r3_exit: float) -> tuple[float, float]:
+    """Fallback: r3 from the position by false position, p from the velocity inside it."""
     vmax = half.v
 
     def p_for(r3: float) -> float:
@@ -184,7 +256,7 @@ def _touching(half: _Half, target: float, r3_exit: float) -> Pieces:
     x_lo = x_of_r3(0.0)
     x_hi = x_of_r3(r3_exit)
     r3 = solve_increasing(x_of_r3, target, 0.0, r3_exit, x_lo, x_hi)
-    return half.pieces(p_for(r3), r3)
+    return p_for(r3), r3
 
 
 __all__ = ["optimal_pieces"]
