@@ -76,6 +76,24 @@ def random_moves(n: int, seed: int) -> list[Move]:
     return moves
 
 
+def touching_moves(moves: Sequence[Move]) -> list[Move]:
+    """Each move's limits with a distance in the rare family that touches v̂ at the midpoint
+    without cruising (found with the planner's internals), the slowest case to plan."""
+    from dmcd.trajectory.optimal import _Half
+    from dmcd.trajectory.seed_profile import seed_times
+
+    out = []
+    for k, m in enumerate(moves):
+        lim = m.limits.as_tuple()
+        half = _Half(*lim)
+        x_entry = half.end(half.solve(1, lim[0], 0.0), 0.0)[0]
+        x_exit = 0.5 * lim[0] * seed_times(math.inf, *lim).accel_time
+        if x_exit > x_entry:
+            w = (k * 0.618034) % 1.0  # spread over the family, deterministically
+            out.append(Move(0.0, 2.0 * (x_entry + w * (x_exit - x_entry)), m.limits))
+    return out
+
+
 def percentile(values: Sequence[float], p: float) -> float:
     """The nearest-rank ``p``-th percentile (0 < p <= 100) of ``values``."""
     ordered = sorted(values)
@@ -139,6 +157,9 @@ def bench_plans(moves: Sequence[Move], repeat: int) -> list[Row]:
     rows = [
         row(f"plan {p}, random moves", time_each(plan_calls(moves, p), repeat)) for p in PROFILES
     ]
+    touching = touching_moves(moves)
+    rows.append(row("plan optimal, v-touching moves", time_each(plan_calls(touching, "optimal"),
+                                                                 repeat)))
     for p in PROFILES:
         call = plan_calls([Move(FIG3_X0, FIG3_X1, FIG3_LIMITS)], p)[0]
         rows.append(row(f"plan {p}, Figure 3 move", time_repeated(call, FIG3_CALLS)))

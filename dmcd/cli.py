@@ -43,6 +43,9 @@ OPTION_OF_FIELD = {
 }
 """Planner field names (as in PlanningError messages) -> the option a user typed."""
 
+NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+"""A negative number as a user writes it, exponent included: a value, never an option."""
+
 Handler = Callable[[argparse.Namespace], int]
 
 
@@ -86,6 +89,8 @@ def add_plan_parser(commands: Any) -> None:
             "snap bounds (SI units). The defaults are the seed's Figure 3 move."
         ),
     )
+    # argparse (3.11) reads "-1e-3" as an option, not a number: widen its number pattern
+    p._negative_number_matcher = NEGATIVE_NUMBER
     moves = p.add_argument_group("move (SI units; defaults: the seed's Figure 3 move)")
     for field, unit, label in (
         ("x0", "m", "start position"),

@@ -207,3 +207,12 @@ def test_subprocess_python_m_dmcd_cli() -> None:
     assert [row[1] for row in doc["samples"]] == [0.05, 0.10]
     bad = python_m_dmcd("plan", "--vmax", "-1")
     assert bad.returncode == 2 and "--vmax" in bad.stderr
+
+
+def test_negative_numbers_in_scientific_notation_are_values(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert cli.main(["plan", "--from", "-1e-3", "--to", "-5e-2", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    want = plan(-1e-3, -5e-2, Limits(0.04, 0.02, 0.03, 0.1)).duration
+    assert doc["duration"] == want

@@ -9,6 +9,7 @@ import pytest
 import dmcd.trajectory.optimal as optimal_mod
 from dmcd.trajectory import Limits, plan
 from tests.lp_oracle import lp_min_time
+from tests.trajectory_checks import check_trajectory
 
 MARGIN = 0.005  # the target: within 0.5 % of the LP bound
 
@@ -54,7 +55,9 @@ def test_touching_cases_use_the_touching_family(monkeypatch: pytest.MonkeyPatch)
 @pytest.mark.parametrize(("length", "limits"), CASES)
 def test_optimal_within_half_a_percent_of_lp(length: float, limits: tuple[float, ...]) -> None:
     lim = Limits(*limits)
-    ours = plan(0.0, length, lim).duration
+    traj = plan(0.0, length, lim)
+    check_trajectory(traj, 0.0, length, lim)
+    ours = traj.duration
     seed = plan(0.0, length, lim, "seed").duration
     bound = lp_min_time(length, lim.as_tuple(), t_hi=seed * 1.02, n=300).duration
     assert ours <= bound * (1.0 + MARGIN), (ours, bound)

@@ -171,3 +171,23 @@ def test_velocity_touching_moves(
     assert traj.duration <= plan(0.0, x1, lim, "seed").duration * (1.0 + 1e-12)
     peak_v = abs(traj.sample(0.5 * traj.duration)[1])  # at the midpoint
     assert peak_v == pytest.approx(v, rel=1e-9)  # it does touch v̂
+
+
+huge_range = st.floats(min_value=-300.0, max_value=300.0).map(lambda e: 10.0**e)
+
+
+@settings(max_examples=300, derandomize=True, deadline=None)
+@given(x0=st.floats(min_value=-1e300, max_value=1e300),
+       distance=huge_range, v=huge_range, a=huge_range, j=huge_range, s=huge_range,
+       profile=st.sampled_from(PROFILES))
+def test_any_finite_input_plans_exactly_or_raises_planning_error(
+    x0: float, distance: float, v: float, a: float, j: float, s: float, profile: str
+) -> None:
+    """Far outside any cart: either an exact plan or the documented ValueError, never another."""
+    lim = Limits(v, a, j, s)
+    x1 = x0 + distance
+    try:
+        traj = plan(x0, x1, lim, profile)
+    except PlanningError:
+        return
+    check_trajectory(traj, x0, x1, lim)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 
 from dmcd.trajectory import Limits, Trajectory
 
@@ -62,6 +63,22 @@ def check_trajectory(traj: Trajectory, x0: float, x1: float, lim: Limits) -> Non
     peaks = segment_extremes(traj)
     for name, peak, bound in zip(("v", "a", "j", "s"), peaks, bounds, strict=True):
         assert peak <= bound * (1.0 + REL), f"|{name}| peak {peak!r} > bound {bound!r}"
+    # the per-cycle sampler agrees with each segment's own polynomial inside and at its ends
+    starts = [seg.t0 for seg in traj.segments]
+    for seg in traj.segments:
+        for frac in (0.0, 0.37, 0.81):
+            t_s = seg.t0 + frac * seg.duration
+            got = traj.sample(t_s)
+            # in floats t_s may round onto the next segment's start: compare with that one
+            owner = traj.segments[bisect_right(starts, t_s) - 1]
+            want = owner.at(t_s - owner.t0)
+            if t_s <= 0.0:
+                want = (x0, 0.0, 0.0, 0.0)
+            elif t_s >= traj.duration:
+                want = (x1, 0.0, 0.0, 0.0)
+            assert abs(got[0] - want[0]) <= REL * max(1.0, abs(x1))
+            for k in range(1, 4):
+                assert abs(got[k] - want[k]) <= REL * bounds[k - 1]
     # sampling holds the start before 0 and the end after t_f
     assert traj.sample(-1.0) == (x0, 0.0, 0.0, 0.0)
     assert traj.sample(traj.duration + 1.0) == (x1, 0.0, 0.0, 0.0)

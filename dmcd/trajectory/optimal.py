@@ -14,7 +14,8 @@ with arcs on the jerk and acceleration bounds (SPEC §3):
 * a cruise at v̂: the nested profile (jerk back to zero at v̂) is optimal, plus cruise.
 
 Each family is solved to float resolution; the tests hold the result against a linear
-program over piecewise-constant snap (within 0.05 % on the cases checked).
+program over piecewise-constant snap (optimal/LP at most 1.00035 on the 37 cases checked;
+the LP checks bounds at grid points only, so it may sit slightly below any exact move).
 """
 
 from __future__ import annotations
