@@ -103,15 +103,22 @@ def scale_of(ref: Reference, ts: Sequence[float], i: int) -> float:
     return 1.0 + max(abs(ref.sample(t)[i]) for t in ts)
 
 
+def draw_reference(
+    data: st.DataObject, signal: str, function: str
+) -> tuple[dict[str, object], float, float, Reference]:
+    """Draw parameters and integration constants, and build the reference from them."""
+    p = data.draw(params_for(function), label="params")
+    x0 = data.draw(reals(-5.0, 5.0), label="start_position")
+    v0 = data.draw(reals(-5.0, 5.0), label="start_velocity")
+    return p, x0, v0, make_reference(signal, function, p, start_position=x0, start_velocity=v0)
+
+
 @pytest.mark.parametrize(("signal", "function"), COMBOS)
 @SETTINGS
 @given(data=st.data())
 def test_analytic_consistency(signal: str, function: str, data: st.DataObject) -> None:
     """Each component is the derivative of the previous and the previous is its primitive."""
-    p = data.draw(params_for(function), label="params")
-    x0 = data.draw(reals(-5.0, 5.0), label="start_position")
-    v0 = data.draw(reals(-5.0, 5.0), label="start_velocity")
-    ref = make_reference(signal, function, p, start_position=x0, start_velocity=v0)
+    p, _x0, _v0, ref = draw_reference(data, signal, function)
     ks = knots(p)
     gap = min((b - a for a, b in itertools.pairwise(ks)), default=1.0)
     h = 1e-3 * min(gap, 1.0)
@@ -143,10 +150,7 @@ def test_analytic_consistency(signal: str, function: str, data: st.DataObject) -
 @given(data=st.data())
 def test_signal_and_integration_constants(signal: str, function: str, data: st.DataObject) -> None:
     """The signal component is the function itself; x(0), v(0) are the given constants."""
-    p = data.draw(params_for(function), label="params")
-    x0 = data.draw(reals(-5.0, 5.0), label="start_position")
-    v0 = data.draw(reals(-5.0, 5.0), label="start_velocity")
-    ref = make_reference(signal, function, p, start_position=x0, start_velocity=v0)
+    p, x0, v0, ref = draw_reference(data, signal, function)
     assert isinstance(ref, Reference)
     assert ref.signal == signal
     order = SIGNALS.index(signal)
