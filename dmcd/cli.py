@@ -1,6 +1,6 @@
 """The ``dmcd`` command line: the imperative shell around the planner (and later the daemon).
 
-Subcommands register themselves in ``COMMANDS``; this release has ``plan`` only. Every
+Subcommands register themselves in ``COMMANDS``; this release has ``plan`` and ``simulate``. Every
 bad argument ends in exit status 2 with a message naming the argument; arguments and
 output paths are checked before any output is written.
 """
@@ -137,15 +137,22 @@ def add_plan_parser(commands: Any) -> None:
     p.set_defaults(handler=run_plan, command_parser=p)
 
 
-COMMANDS: tuple[Callable[[Any], None], ...] = (add_plan_parser,)
-"""One registration function per subcommand (``run``, ``simulate``, ``bench`` come later)."""
+def add_simulate(commands: Any) -> None:
+    """Register ``dmcd simulate`` (its own module: it pulls in the control stack)."""
+    from dmcd.simulate_cli import add_simulate_parser
+
+    add_simulate_parser(commands, finite_float, NEGATIVE_NUMBER)
+
+
+COMMANDS: tuple[Callable[[Any], None], ...] = (add_plan_parser, add_simulate)
+"""One registration function per subcommand (``run`` and ``bench`` come later)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The top-level parser with every registered subcommand."""
     parser = argparse.ArgumentParser(
         prog="dmcd",
-        description="dmcd: controller daemon for a dual-motor cart (this release: the planner).",
+        description="dmcd: controller daemon for a dual-motor cart (this release: plan, simulate).",
     )
     parser.add_argument("--version", action="version", version=f"dmcd {__version__}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)

@@ -92,3 +92,60 @@ def plot_trajectory(traj: Trajectory, limits: Limits, path: str | Path) -> None:
         f"{len(traj.segments)} segments"
     )
     fig.savefig(path, dpi=120)
+
+
+SIM_PANELS = (
+    ("x", "x_ref", "position error [µm]"),
+    ("v", "v_ref", "v [m/s]"),
+    ("a", "a_ref", "a [m/s²]"),
+)
+
+
+def plot_simulation(result: Any, path: str | Path) -> None:
+    """Position, velocity, acceleration against their references and both motor torques.
+
+    The position panel shows the true cart position and the measured one as errors to the
+    target (µm), since at micrometre accuracy the curves would otherwise coincide.
+    """
+    import numpy as np
+
+    cols = {name: i for i, name in enumerate(result.columns)}
+    data = np.asarray(result.rows, dtype=float)
+    t = data[:, cols["t"]]
+    fig = _figure()
+    axes = fig.subplots(5, 1, sharex=True, height_ratios=(1.0, 1.0, 1.0, 1.0, 1.3))
+    x1 = result.x1_m
+    ax = axes[0]
+    ax.plot(t, data[:, cols["x_ref"]], color="k", linestyle="--", linewidth=1.0, label="x_ref")
+    ax.plot(t, data[:, cols["x_true"]], color="C0", label="x (true)")
+    ax.set_ylabel("x [m]")
+    ax.legend(loc="lower right", fontsize=8)
+    ax = axes[1]
+    um = 1e6
+    ax.plot(t, (data[:, cols["x_true"]] - x1) * um, color="C0", label="true − target")
+    ax.plot(t, (data[:, cols["x"]] - x1) * um, color="C1", alpha=0.7, label="measured − target")
+    ax.set_ylim(-50.0, 50.0)
+    ax.set_ylabel("x − x₁ [µm]")
+    ax.legend(loc="upper right", fontsize=8)
+    for ax, (name, ref, label) in zip(axes[2:4], SIM_PANELS[1:], strict=True):
+        ax.plot(t, data[:, cols[ref]], color="k", linestyle="--", linewidth=1.0, label=ref)
+        ax.plot(t, data[:, cols[name]], color="C2", linewidth=0.8, label=f"{name} (observer)")
+        ax.set_ylabel(label)
+        ax.legend(loc="upper right", fontsize=8)
+    ax = axes[4]
+    ax.plot(t, data[:, cols["tau_a"]], color="C3", linewidth=0.8, label="τ_a")
+    ax.plot(t, data[:, cols["tau_b"]], color="C2", linewidth=0.8, label="τ_b")
+    ax.plot(t, data[:, cols["u"]], color="k", linewidth=0.8, label="u = τ_a + τ_b")
+    ax.set_ylabel("torque [N·m]")
+    ax.set_xlabel("t [s]")
+    ax.legend(loc="upper right", fontsize=8)
+    for ax in axes:
+        ax.axvline(result.trajectory.duration, color="0.6", linestyle=":", linewidth=0.8)
+        ax.grid(True, alpha=0.3)
+    m = result.metrics
+    settle = m["settle_time"]
+    fig.suptitle(
+        f"{result.x0_m:g} → {x1:g} m: final error {m['final_error'] * um:+.2f} µm, "
+        + ("never settled" if settle is None else f"settled {settle:.3f} s after the move")
+    )
+    fig.savefig(path, dpi=120)

@@ -1,0 +1,161 @@
+"""The pure per-cycle core: encoders → observer → reference → controller → C^N split.
+
+``ControlLoop.step`` takes the cycle's time and the two encoder readings and returns the
+two motor torques; every intermediate value of the cycle stays on the object for the
+telemetry row. No clock, no I/O: the runner owns those.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+from dmcd.control.cascade import MOVE, Cascade, CascadeConfig, ScheduleConfig
+from dmcd.control.feedforward import FeedForward, FeedForwardConfig, FfPid, FfPidConfig
+from dmcd.control.observer import Observer, ObserverConfig
+from dmcd.control.pid import AntiWindup
+from dmcd.control.split import CnSplit, SplitConfig
+
+State = tuple[float, float, float, float]
+
+
+class Reference(Protocol):
+    """A trajectory or a reference function: (x, v, a, j) at a time from its start."""
+
+    def sample(self, t: float) -> State: ...
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Which scheme runs, with its gains; all forces at the cart (SPEC §4)."""
+
+    scheme: Literal["ppi", "ppipi", "ffpid"] = "ppi"
+    antiwindup: AntiWindup = "conditioned"
+    compliance_m_per_n: float = 5e-7
+    cascade: CascadeConfig = field(default_factory=CascadeConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    feedforward: FeedForwardConfig = field(default_factory=FeedForwardConfig)
+    ffpid: FfPidConfig = field(default_factory=FfPidConfig)
+
+
+@dataclass(frozen=True)
+class Mechanics:
+    """The scaling the controller believes: metres per encoder count, force per torque."""
+
+    metres_per_count: float
+    force_per_torque: float  # n/d, N at the cart per N·m of motor torque
+    torque_max_nm: float
+
+
+class ControlLoop:
+    """One controller instance: holds a position, follows a move or tracks a reference."""
+
+    def __init__(
+        self,
+        controller: ControllerConfig,
+        split: SplitConfig,
+        observer: ObserverConfig,
+        mechanics: Mechanics,
+        period_s: float,
+    ) -> None:
+        self.config = controller
+        self.mech = mechanics
+        self.period_s = period_s
+        self.observer = Observer(observer, period_s)
+        self.splitter = CnSplit(split, mechanics.torque_max_nm)
+        self.split_to_target = split.reference == "target"
+        self.scheme = controller.scheme
+        fpt = mechanics.force_per_torque
+        self.torque_per_force = 1.0 / fpt
+        self.limit_n = self.splitter.u_limit_nm * fpt
+        self.cascade = Cascade(
+            controller.cascade,
+            controller.schedule,
+            controller.feedforward,
+            period_s,
+            controller.antiwindup,
+            nested=controller.scheme == "ppipi",
+            force_per_torque=fpt,
+        )
+        self.ffpid = FfPid(controller.ffpid, period_s, controller.antiwindup)
+        self.ff = FeedForward(controller.feedforward)
+        self.half_mpc = 0.5 * mechanics.metres_per_count
+        self.compliance = controller.compliance_m_per_n
+        self.reference: Reference | None = None
+        self.ref_t0_s = 0.0
+        self.ref_end_s = 0.0  # the move's end time; inf for a reference function
+        self.target_m = 0.0
+        self.has_target = False
+        # the cycle's values, for telemetry
+        self.x_meas = self.x_hat = self.v_hat = self.a_hat = 0.0
+        self.x_ref = self.v_ref = self.a_ref = 0.0
+        self.force_n = self.u_nm = self.tau_a_nm = self.tau_b_nm = self.preload_nm = 0.0
+        self.initialised = False
+
+    # -- commands (between cycles) ---------------------------------------------------------
+
+    def hold(self, x_m: float) -> None:
+        """Hold ``x_m`` (constant reference, its own target)."""
+        self.reference = None
+        self.target_m = x_m
+        self.has_target = True
+        self.ref_end_s = 0.0
+
+    def follow(self, reference: Reference, t0_s: float, duration_s: float, target_m: float) -> None:
+        """Follow a planned move that starts at ``t0_s`` and ends at ``target_m``."""
+        self.reference = reference
+        self.ref_t0_s = t0_s
+        self.ref_end_s = t0_s + duration_s
+        self.target_m = target_m
+        self.has_target = True
+
+    def track(self, reference: Reference, t0_s: float) -> None:
+        """Track a reference function from ``t0_s`` on (no final target)."""
+        self.reference = reference
+        self.ref_t0_s = t0_s
+        self.ref_end_s = float("inf")
+        self.has_target = False
+
+    # -- the cycle --------------------------------------------------------------------------
+
+    def step(self, t_s: float, counts_a: int, counts_b: int) -> tuple[float, float]:
+        """One cycle at time ``t_s``: the two motor torques (N·m) from the two encoders."""
+        # a count stands for the interval [c, c+1): its centre is the unbiased position
+        x = (counts_a + counts_b + 1) * self.half_mpc
+        if not self.initialised:
+            self.observer.reset(x)
+            self.initialised = True
+            if not self.has_target and self.reference is None:
+                self.hold(x)
+        self.x_meas = x
+        ref = self.reference
+        if ref is None:
+            x_ref, v_ref, a_ref = self.target_m, 0.0, 0.0
+        else:
+            x_ref, v_ref, a_ref, _ = ref.sample(t_s - self.ref_t0_s)
+        self.x_ref, self.v_ref, self.a_ref = x_ref, v_ref, a_ref
+        x_hat, v_hat, a_hat = self.observer.update(x, a_ref)
+        self.x_hat, self.v_hat, self.a_hat = x_hat, v_hat, a_hat
+        settling = t_s >= self.ref_end_s
+        lim = self.limit_n
+        # the gear contacts deflect under the cart's force: the motors lead the cart by F/2k
+        e_pos = x_ref - (x - self.compliance * self.force_n)
+        if self.scheme == "ffpid":
+            offset = self.ff.force_n(v_ref, a_ref)
+            force = offset + self.ffpid.force_n(e_pos, v_ref - v_hat, a_ref - a_hat, offset, lim)
+            force = lim if force > lim else (-lim if force < -lim else force)
+        else:
+            force = self.cascade.force_n(e_pos, v_ref, a_ref, v_hat, a_hat, settling, lim)
+        self.force_n = force
+        u = force * self.torque_per_force
+        self.u_nm = u
+        if self.split_to_target and self.has_target:
+            tau_a, tau_b, f = self.splitter.split(u, x - self.target_m, v_hat, a_hat)
+        else:
+            tau_a, tau_b, f = self.splitter.split(u, x - x_ref, v_hat - v_ref, a_hat - a_ref)
+        self.tau_a_nm, self.tau_b_nm, self.preload_nm = tau_a, tau_b, f
+        return tau_a, tau_b
+
+    @property
+    def zone(self) -> int:
+        return self.cascade.zone if self.scheme != "ffpid" else MOVE

@@ -1,0 +1,44 @@
+"""The direct backend: the simulated cart in memory, no bus, stepped by the runner's clock.
+
+Torques written in cycle k act from the SYNC of cycle k+1 when ``delay_cycles`` is 1, as
+a synchronous RPDO does on the bus (the default, so the two backends agree); with 0 they
+act at once, over the period that follows the cycle that computed them.
+"""
+
+from __future__ import annotations
+
+from dmcd.drives.interface import Feedback
+from dmcd.errors import ConfigError
+from dmcd.plant import Cart, CartParams
+
+
+class DirectDrives:
+    """Two drives on the in-memory plant; ``cart`` is exposed for the simulation's truth."""
+
+    def __init__(
+        self, params: CartParams, x0_m: float, period_s: float, delay_cycles: int = 1
+    ) -> None:
+        if delay_cycles not in (0, 1):
+            raise ConfigError(f"delay_cycles must be 0 or 1, got {delay_cycles!r}")
+        self.cart = Cart(params, x0_m)
+        self.period_s = period_s
+        self.delay_cycles = delay_cycles
+        self.active = (0.0, 0.0)  # torques acting on the plant now
+        self.pending = (0.0, 0.0)  # written, waiting for the next SYNC
+        self.started = False
+
+    def sync(self, t_s: float) -> Feedback:
+        if self.started:
+            # the period since the last SYNC passes under the torques that were active
+            torques = self.active if self.delay_cycles else self.pending
+            self.cart.step(torques[0], torques[1], self.period_s)
+            self.active = self.pending
+        self.started = True
+        counts_a, counts_b = self.cart.encoder_counts()
+        return Feedback(t_s, counts_a, counts_b, True)
+
+    def command(self, tau_a_nm: float, tau_b_nm: float) -> None:
+        self.pending = (tau_a_nm, tau_b_nm)
+
+    def close(self) -> None:
+        self.active = self.pending = (0.0, 0.0)

@@ -1,0 +1,1 @@
+"""The imperative shell around the core: clocks, the runner (the cycle), telemetry."""

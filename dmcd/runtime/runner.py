@@ -1,0 +1,79 @@
+"""The cycle: SYNC and feedback in, the pure core step, torques out, one telemetry row.
+
+The same ``Runner.cycle`` serves the lockstep simulation (here) and the real-time daemon
+(a later issue): time is passed in as ``t_k = t_0 + k·T``, never read.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from dmcd.control.loop import ControlLoop
+from dmcd.drives.interface import DrivePair
+from dmcd.runtime.telemetry import Telemetry
+
+COLUMNS = (
+    "t", "x_ref", "v_ref", "a_ref", "x", "v", "u", "tau_a", "tau_b",
+    "a", "preload", "zone", "x_true", "v_true", "gap_a", "gap_b",
+)  # fmt: skip
+"""Telemetry columns (SI; x, v, a are the controller's measurement and estimates)."""
+
+Truth = Callable[[], tuple[float, float, float, float]]
+"""The simulated plant's true (x, v, gap_a, gap_b) at the cycle's SYNC."""
+
+NO_TRUTH = (float("nan"),) * 4
+
+
+class Runner:
+    """Drives one ``ControlLoop`` over one ``DrivePair``."""
+
+    def __init__(
+        self,
+        loop: ControlLoop,
+        drives: DrivePair,
+        period_s: float,
+        telemetry: Telemetry,
+        truth: Truth | None = None,
+    ) -> None:
+        self.loop = loop
+        self.drives = drives
+        self.period_s = period_s
+        self.telemetry = telemetry
+        self.truth = truth
+        self.k = 0
+
+    def cycle(self, t_s: float) -> None:
+        """One control cycle at ``t_s``."""
+        loop = self.loop
+        fb = self.drives.sync(t_s)
+        tau_a, tau_b = loop.step(t_s, fb.counts_a, fb.counts_b)
+        self.drives.command(tau_a, tau_b)
+        truth = self.truth() if self.truth is not None else NO_TRUTH
+        self.telemetry.append(
+            (
+                t_s,
+                loop.x_ref,
+                loop.v_ref,
+                loop.a_ref,
+                loop.x_meas,
+                loop.v_hat,
+                loop.u_nm,
+                tau_a,
+                tau_b,
+                loop.a_hat,
+                loop.preload_nm,
+                float(loop.zone),
+                *truth,
+            )
+        )
+        self.k += 1
+
+    def run_lockstep(self, cycles: int, progress: Callable[[int], None] | None = None) -> None:
+        """``cycles`` cycles in simulated time: t_k = k·T, as fast as the CPU allows."""
+        period = self.period_s
+        cycle = self.cycle
+        k0 = self.k
+        for i in range(cycles):
+            cycle((k0 + i) * period)
+            if progress is not None and i % 1000 == 999:
+                progress(i + 1)

@@ -1,0 +1,131 @@
+"""Closed-loop simulation in lockstep: one planned move on the simulated cart, judged on truth.
+
+The runner, the core and the drive interface are the daemon's; only the clock (simulated
+time, one period per cycle) and the backend (the plant in memory) differ.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from dmcd.control.loop import ControlLoop
+from dmcd.drives.direct import DirectDrives
+from dmcd.errors import ConfigError
+from dmcd.runtime.runner import COLUMNS, Runner
+from dmcd.runtime.telemetry import Telemetry
+from dmcd.schema import Config
+from dmcd.trajectory import Trajectory, plan
+
+MAX_CYCLES = 10_000_000
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """The run's telemetry (one row per cycle, ``COLUMNS``) and its summary figures."""
+
+    trajectory: Trajectory
+    x0_m: float
+    x1_m: float
+    columns: tuple[str, ...]
+    rows: list[tuple[float, ...]]
+    metrics: dict[str, Any]
+
+
+def build_loop(config: Config) -> ControlLoop:
+    return ControlLoop(
+        config.controller,
+        config.split,
+        config.observer,
+        config.drives.mechanics(),
+        config.period_s,
+    )
+
+
+def simulate(
+    config: Config,
+    x1_m: float,
+    x0_m: float = 0.05,
+    duration_s: float | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> SimulationResult:
+    """Hold ``x0_m``, move to ``x1_m`` from t = 0, run ``duration_s`` (default: move + after)."""
+    for name, value in (("--move", x1_m), ("--from", x0_m)):
+        if not math.isfinite(value):
+            raise ConfigError(f"{name} must be a finite position in m, got {value!r}")
+    traj = plan(x0_m, x1_m, config.move.limits(), config.move.profile)
+    if duration_s is None:
+        duration_s = traj.duration + config.simulation.after_move_s
+    if not (math.isfinite(duration_s) and duration_s > 0.0):
+        raise ConfigError(f"--duration must be > 0 s, got {duration_s!r}")
+    period = config.period_s
+    cycles = math.floor(duration_s / period + 1e-9) + 1
+    if cycles > MAX_CYCLES:
+        raise ConfigError(
+            f"--duration gives {cycles} cycles at period_s={period}; at most {MAX_CYCLES}"
+        )
+    drives = DirectDrives(config.plant, x0_m, period, config.drives.torque_delay_cycles)
+    loop = build_loop(config)
+    loop.follow(traj, 0.0, traj.duration, x1_m)
+    cart = drives.cart
+
+    def truth() -> tuple[float, float, float, float]:
+        g_a, g_b = cart.gaps_m()
+        return (cart.x_m, cart.v_m_s, g_a, g_b)
+
+    telemetry = Telemetry(COLUMNS, cycles)
+    runner = Runner(loop, drives, period, telemetry, truth)
+    runner.run_lockstep(cycles, progress)
+    drives.close()
+    rows = telemetry.snapshot()
+    metrics = summarise(rows, traj, x0_m, x1_m, config, loop)
+    return SimulationResult(traj, x0_m, x1_m, COLUMNS, rows, metrics)
+
+
+def summarise(
+    rows: list[tuple[float, ...]],
+    traj: Trajectory,
+    x0_m: float,
+    x1_m: float,
+    config: Config,
+    loop: ControlLoop,
+) -> dict[str, Any]:
+    """The figures ``dmcd simulate --json`` prints (SI units; errors on the true position)."""
+    col = {name: i for i, name in enumerate(COLUMNS)}
+    it, ix, ixr = col["t"], col["x_true"], col["x_ref"]
+    ita, itb = col["tau_a"], col["tau_b"]
+    period = config.period_s
+    t_end = traj.duration
+    tol = config.simulation.settle_tolerance_m
+    sigma = 1.0 if x1_m >= x0_m else -1.0
+    last_out = -1
+    for k, row in enumerate(rows):
+        if row[it] >= t_end - 1e-12 and abs(row[ix] - x1_m) > tol:
+            last_out = k
+    if last_out == len(rows) - 1:
+        settle: float | None = None
+    elif last_out < 0:
+        settle = 0.0
+    else:
+        settle = max(0.0, rows[last_out + 1][it] - t_end)
+    window = config.simulation.standstill_window_s
+    t_last = rows[-1][it]
+    tail = [row[ix] - x1_m for row in rows if row[it] > t_last - window + 1e-12]
+    energy = sum(row[ita] ** 2 + row[itb] ** 2 for row in rows) * period
+    return {
+        "duration": t_end,
+        "settle_time": settle,
+        "final_error": rows[-1][ix] - x1_m,
+        "final_error_measured": rows[-1][col["x"]] - x1_m,
+        "max_following_error": max(abs(row[ixr] - row[ix]) for row in rows),
+        "overshoot": max(0.0, max(sigma * (row[ix] - x1_m) for row in rows)),
+        "rms_error_standstill": math.sqrt(sum(e * e for e in tail) / len(tail)),
+        "max_error_standstill": max(abs(e) for e in tail),
+        "energy": energy,
+        "peak_torque": max(max(abs(row[ita]), abs(row[itb])) for row in rows),
+        "cycles": len(rows),
+        "zone_switches": loop.cascade.switches,
+        "simulated_s": len(rows) * period,
+    }

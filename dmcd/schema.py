@@ -1,0 +1,112 @@
+"""The configuration tree of dmcd: frozen, validated dataclasses, one per section.
+
+``dmcd.config`` loads YAML into this tree and applies ``--set dotted.path=value``
+overrides; each section checks its own ranges and names the field it rejects.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+from dmcd.control.loop import ControllerConfig, Mechanics
+from dmcd.control.observer import ObserverConfig
+from dmcd.control.split import SplitConfig
+from dmcd.errors import ConfigError
+from dmcd.plant import CartParams
+from dmcd.trajectory import PROFILES, Limits
+
+
+def _positive(name: str, value: float, unit: str) -> None:
+    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
+        raise ConfigError(f"{name} must be a finite number > 0 {unit}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class MoveConfig:
+    """Bounds and profile of planned moves (SI); defaults: the seed's Figure 3 move."""
+
+    profile: Literal["optimal", "seed"] = "optimal"
+    vmax: float = 0.04
+    amax: float = 0.02
+    jmax: float = 0.03
+    smax: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.profile not in PROFILES:
+            raise ConfigError(f"profile must be one of {', '.join(PROFILES)}, got {self.profile!r}")
+        for name, unit in (("vmax", "m/s"), ("amax", "m/s²"), ("jmax", "m/s³"), ("smax", "m/s⁴")):
+            _positive(name, getattr(self, name), unit)
+
+    def limits(self) -> Limits:
+        return Limits(vmax=self.vmax, amax=self.amax, jmax=self.jmax, smax=self.smax)
+
+
+@dataclass(frozen=True)
+class DrivesConfig:
+    """What the controller believes of the mechanics and the drives (the real cart's data)."""
+
+    backend: Literal["direct"] = "direct"
+    gear_ratio: float = 5.0
+    pinion_radius_m: float = 0.01
+    encoder_counts_per_turn: int = 8192
+    torque_max_nm: float = 0.5
+    rated_torque_nm: float = 0.25
+    torque_delay_cycles: int = 1
+
+    def __post_init__(self) -> None:
+        _positive("gear_ratio", self.gear_ratio, "")
+        _positive("pinion_radius_m", self.pinion_radius_m, "m")
+        _positive("torque_max_nm", self.torque_max_nm, "N·m")
+        _positive("rated_torque_nm", self.rated_torque_nm, "N·m")
+        if not 1 <= self.encoder_counts_per_turn <= 1 << 30:
+            raise ConfigError(
+                f"encoder_counts_per_turn must be in [1, 2^30], got {self.encoder_counts_per_turn}"
+            )
+        if self.torque_delay_cycles not in (0, 1):
+            raise ConfigError(
+                f"torque_delay_cycles must be 0 or 1, got {self.torque_delay_cycles!r}"
+            )
+
+    def mechanics(self) -> Mechanics:
+        n, d = self.gear_ratio, self.pinion_radius_m
+        return Mechanics(
+            metres_per_count=2.0 * math.pi * d / (n * self.encoder_counts_per_turn),
+            force_per_torque=n / d,
+            torque_max_nm=self.torque_max_nm,
+        )
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """How ``dmcd simulate`` judges a run (on the plant's true cart position)."""
+
+    settle_tolerance_m: float = 3e-6
+    standstill_window_s: float = 0.5
+    after_move_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        _positive("settle_tolerance_m", self.settle_tolerance_m, "m")
+        _positive("standstill_window_s", self.standstill_window_s, "s")
+        if not (math.isfinite(self.after_move_s) and self.after_move_s >= 0.0):
+            raise ConfigError(f"after_move_s must be ≥ 0 s, got {self.after_move_s!r}")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration; ``period_s`` is the control period."""
+
+    period_s: float = 1e-3
+    move: MoveConfig = field(default_factory=MoveConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    split: SplitConfig = field(default_factory=SplitConfig)
+    observer: ObserverConfig = field(default_factory=ObserverConfig)
+    drives: DrivesConfig = field(default_factory=DrivesConfig)
+    plant: CartParams = field(default_factory=CartParams)
+    simulation: SimulationConfig = field(default_factory=SimulationConfig)
+
+    def __post_init__(self) -> None:
+        p = self.period_s
+        if not (isinstance(p, float | int) and math.isfinite(p) and 1e-5 <= p <= 0.1):
+            raise ConfigError(f"period_s must be in [1e-5, 0.1] s, got {p!r}")

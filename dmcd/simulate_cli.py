@@ -1,0 +1,150 @@
+"""``dmcd simulate``: one closed-loop move on the simulated cart, in lockstep.
+
+Prints a summary (or ``--json``), writes one CSV row per cycle and plots like the seed's
+Figures 2 and 6. ``--set dotted.path=value`` overrides any configuration value.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from dmcd import plotting
+from dmcd.config import apply_overrides, load_yaml
+from dmcd.errors import ConfigError, PlanningError
+from dmcd.runtime.simulate import SimulationResult, simulate
+from dmcd.schema import Config
+
+PLOT_SUFFIXES = (".png", ".svg", ".pdf")
+
+
+def add_simulate_parser(commands: Any, number: Any, negative_matcher: Any) -> None:
+    """Register ``dmcd simulate``; ``number`` is the CLI's finite-float argparse type."""
+    p = commands.add_parser(
+        "simulate",
+        help="run one closed-loop move on the simulated cart (lockstep)",
+        description=(
+            "Simulate the controller on the reference cart (backlash, friction, saturation, "
+            "quantisation) for one planned move, in simulated time. Errors are judged on the "
+            "plant's true cart position."
+        ),
+    )
+    p._negative_number_matcher = negative_matcher
+    p.add_argument("--config", type=Path, metavar="FILE", help="YAML configuration file")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a configuration value by its dotted path (repeatable), "
+        "e.g. --set split.eps_bw=0",
+    )
+    p.add_argument(
+        "--move", dest="x1", type=number, required=True, metavar="X1", help="target position in m"
+    )
+    p.add_argument(
+        "--from", dest="x0", type=number, default=0.05, metavar="X0",
+        help="start position in m (default 0.05)",
+    )  # fmt: skip
+    p.add_argument(
+        "--duration", type=number, metavar="S",
+        help="simulated time in s (default: the move + simulation.after_move_s)",
+    )  # fmt: skip
+    p.add_argument("--json", action="store_true", help="print one JSON object of figures")
+    p.add_argument("--csv", type=Path, metavar="FILE", help="write one row per cycle")
+    p.add_argument(
+        "--plot", type=Path, metavar="FILE.png",
+        help="plot x, v, a against references and both torques",
+    )  # fmt: skip
+    p.add_argument("--quiet", action="store_true", help="no progress output on stderr")
+    p.set_defaults(handler=run_simulate, command_parser=p)
+
+
+def load_config(path: Path | None, overrides: list[str]) -> Config:
+    """The configuration: the file (or the built-in defaults) with the overrides applied."""
+    config = load_yaml(Config, path) if path is not None else Config()
+    return apply_overrides(config, overrides) if overrides else config
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    from dmcd.cli import EXIT_OK, check_output
+
+    check_output("--csv", args.csv)
+    check_output("--plot", args.plot, PLOT_SUFFIXES)
+    if args.plot is not None:
+        plotting.require_matplotlib()
+    config = load_config(args.config, args.overrides)
+    started = time.perf_counter()
+    show = not args.quiet and sys.stderr.isatty()
+
+    def progress(done: int) -> None:
+        if done % 5000 == 0:
+            print(f"\rsimulated {done * config.period_s:8.1f} s", end="", file=sys.stderr)
+
+    try:
+        result = simulate(config, args.x1, args.x0, args.duration, progress if show else None)
+    except PlanningError as exc:
+        raise ConfigError(str(exc)) from exc
+    if show:
+        print("\r", end="", file=sys.stderr)
+    wall_s = time.perf_counter() - started
+    if args.csv is not None:
+        write_csv(args.csv, result)
+    if args.plot is not None:
+        try:
+            plotting.plot_simulation(result, args.plot)
+        except OSError as exc:
+            raise ConfigError(f"--plot {str(args.plot)!r}: {exc.strerror or exc}") from exc
+    if args.json:
+        print(json.dumps(clean(result.metrics), allow_nan=False))
+        return EXIT_OK
+    print(summary(result, wall_s))
+    for path in (args.csv, args.plot):
+        if path is not None:
+            print(f"wrote            {path}")
+    return EXIT_OK
+
+
+def clean(metrics: dict[str, Any]) -> dict[str, Any]:
+    """JSON-safe figures: a non-finite float becomes null."""
+    return {
+        k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+        for k, v in metrics.items()
+    }
+
+
+def write_csv(path: Path, result: SimulationResult) -> None:
+    try:
+        with path.open("w", newline="") as out:
+            writer = csv.writer(out)
+            writer.writerow(result.columns)
+            writer.writerows(result.rows)
+    except OSError as exc:
+        raise ConfigError(f"--csv {str(path)!r}: {exc.strerror or exc}") from exc
+
+
+def summary(result: SimulationResult, wall_s: float) -> str:
+    m = result.metrics
+    settle = m["settle_time"]
+    um = 1e6
+    lines = [
+        f"move             {result.x0_m:g} m -> {result.x1_m:g} m, "
+        f"trajectory {m['duration']:.4f} s",
+        "settle time      "
+        + ("never (within the run)" if settle is None else f"{settle:.4f} s after the move"),
+        f"final error      {m['final_error'] * um:+.3f} µm (true position)",
+        f"standstill rms   {m['rms_error_standstill'] * um:.3f} µm over the last window",
+        f"max following    {m['max_following_error'] * um:.1f} µm",
+        f"overshoot        {m['overshoot'] * um:.3f} µm",
+        f"energy ∫τ²dt     {m['energy']:.6g} N²m²s",
+        f"peak torque      {m['peak_torque']:.4f} N·m",
+        f"cycles           {m['cycles']} ({m['simulated_s'] / wall_s:.1f}× real time)",
+    ]
+    return "\n".join(lines)
