@@ -33,9 +33,13 @@ Scheme = Literal["ppi", "ppipi", "ffpid"]
 
 @dataclass(frozen=True)
 class ScheduleConfig:
-    """Gain schedule near the target (SPEC §4); thresholds on the observer's estimates."""
+    """Gain schedule near the target (SPEC §4); thresholds on the observer's estimates.
 
-    enabled: bool = True
+    Off by default: on the reference cart the seed's ×1/100 leaves the integrator too weak
+    to pull a cart that arrives tens of µm off through static friction (README).
+    """
+
+    enabled: bool = False
     near_position_m: float = 2e-3
     near_pos_scale: float = 0.01
     near_vel_scale: float = 0.01
@@ -60,13 +64,15 @@ class ScheduleConfig:
 class CascadeConfig:
     """Gains of the cascade. ``pos_kp`` in 1/s.
 
-    ``vel``: in P-PI a force PI (kp N·s/m, ki N/m); in P-PI-PI an acceleration command PI
-    (kp 1/s, ki 1/s²). ``acc``: the P-PI-PI acceleration PI (kp kg, ki kg/s).
+    ``vel``: the P-PI velocity PI, a force (kp N·s/m, ki N/m). ``vel_nested``: the P-PI-PI
+    velocity PI, an acceleration command (kp 1/s, ki 1/s²); ``acc``: the P-PI-PI
+    acceleration PI, a force on top of the model's M·a_cmd (kp kg, ki kg/s).
     """
 
     pos_kp: float = 60.0
     vel: PidConfig = field(default_factory=lambda: PidConfig(kp=1600.0, ki=4.8e4))
-    acc: PidConfig = field(default_factory=lambda: PidConfig(kp=10.0, ki=500.0))
+    vel_nested: PidConfig = field(default_factory=lambda: PidConfig(kp=120.0, ki=3600.0))
+    acc: PidConfig = field(default_factory=lambda: PidConfig(kp=5.0, ki=0.0))
 
     def __post_init__(self) -> None:
         check_gain("pos_kp", self.pos_kp)
@@ -149,10 +155,11 @@ class Cascade:
         v_cmd = pos_scale * c.pos_kp * e_pos
         # HOLD drops the velocity error: the integrator then acts on position alone
         e_v = v_cmd if zone == HOLD else v_cmd + self.vff * v_ref - v
-        g = c.vel
         if not self.nested:
+            g = c.vel
             offset = self.ff.force_n(v_ref, a_ref)
             return offset + self.vel.update(e_v, scale * g.kp, g.ki, g.kd, g.n, offset, limit_n)
+        g = c.vel_nested
         ga = c.acc
         # the velocity PI holds whenever the torque saturates (conditioned, one level out)
         hold = self.acc.saturated and self.vel.antiwindup != "off"

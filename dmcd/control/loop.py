@@ -32,6 +32,10 @@ class ControllerConfig:
     scheme: Literal["ppi", "ppipi", "ffpid"] = "ppi"
     antiwindup: AntiWindup = "conditioned"
     compliance_m_per_n: float = 5e-7
+    # the known acceleration the observer predicts with: the planner's a_ref, the last
+    # commanded force / mass (what P-PI-PI needs: its loop closes through the estimate),
+    # or none; auto = command for ppipi, reference otherwise
+    observer_input: Literal["auto", "reference", "command", "none"] = "auto"
     cascade: CascadeConfig = field(default_factory=CascadeConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     feedforward: FeedForwardConfig = field(default_factory=FeedForwardConfig)
@@ -81,6 +85,13 @@ class ControlLoop:
         self.ff = FeedForward(controller.feedforward)
         self.half_mpc = 0.5 * mechanics.metres_per_count
         self.compliance = controller.compliance_m_per_n
+        source = controller.observer_input
+        if source == "auto":
+            source = "command" if controller.scheme == "ppipi" else "reference"
+        self.observer_input = ("none", "reference", "command").index(source)
+        mass = controller.feedforward.mass_kg
+        self.inv_mass = 1.0 / mass if mass > 0.0 else 0.0
+        self.force_prev_n = 0.0
         self.reference: Reference | None = None
         self.ref_t0_s = 0.0
         self.ref_end_s = 0.0  # the move's end time; inf for a reference function
@@ -134,7 +145,15 @@ class ControlLoop:
         else:
             x_ref, v_ref, a_ref, _ = ref.sample(t_s - self.ref_t0_s)
         self.x_ref, self.v_ref, self.a_ref = x_ref, v_ref, a_ref
-        x_hat, v_hat, a_hat = self.observer.update(x, a_ref)
+        mode = self.observer_input
+        if mode == 1:
+            u_acc = a_ref
+        elif mode == 2:
+            # the force that acted over the last period (one cycle of transport delay)
+            u_acc = self.force_prev_n * self.inv_mass
+        else:
+            u_acc = 0.0
+        x_hat, v_hat, a_hat = self.observer.update(x, u_acc)
         self.x_hat, self.v_hat, self.a_hat = x_hat, v_hat, a_hat
         settling = t_s >= self.ref_end_s
         lim = self.limit_n
@@ -146,6 +165,7 @@ class ControlLoop:
             force = lim if force > lim else (-lim if force < -lim else force)
         else:
             force = self.cascade.force_n(e_pos, v_ref, a_ref, v_hat, a_hat, settling, lim)
+        self.force_prev_n = self.force_n
         self.force_n = force
         u = force * self.torque_per_force
         self.u_nm = u

@@ -113,6 +113,8 @@ def summarise(
     window = config.simulation.standstill_window_s
     t_last = rows[-1][it]
     tail = [row[ix] - x1_m for row in rows if row[it] > t_last - window + 1e-12]
+    moving = [row[ixr] - row[ix] for row in rows if row[it] <= t_end]
+    seen = [row[ixr] - row[col["x"]] for row in rows if row[it] <= t_end]
     energy = sum(row[ita] ** 2 + row[itb] ** 2 for row in rows) * period
     return {
         "duration": t_end,
@@ -120,6 +122,8 @@ def summarise(
         "final_error": rows[-1][ix] - x1_m,
         "final_error_measured": rows[-1][col["x"]] - x1_m,
         "max_following_error": max(abs(row[ixr] - row[ix]) for row in rows),
+        "rms_following_error": math.sqrt(sum(e * e for e in moving) / len(moving)),
+        "rms_following_error_measured": math.sqrt(sum(e * e for e in seen) / len(seen)),
         "overshoot": max(0.0, max(sigma * (row[ix] - x1_m) for row in rows)),
         "rms_error_standstill": math.sqrt(sum(e * e for e in tail) / len(tail)),
         "max_error_standstill": max(abs(e) for e in tail),

@@ -1,0 +1,124 @@
+# dmcd configuration for the simulated reference cart (SPEC §6): the gains behind the
+# README's results. Every key is optional (the built-in defaults are these values) and
+# any value can be overridden on the command line: --set split.eps_bw=0
+
+# control period (s)
+period_s: 0.001
+
+# bounds of planned moves (SI) and the planner profile; defaults: the seed's Figure 3
+move:
+  profile: optimal
+  vmax: 0.04
+  amax: 0.02
+  jmax: 0.03
+  smax: 0.1
+
+# the control law, in forces at the cart (N; SPEC §4). scheme: ppi | ppipi | ffpid;
+# antiwindup: conditioned | conditional | off. compliance_m_per_n = 1/(2k): the motors
+# lead the cart by F/2k through the two gear contacts in parallel (k = 1e6 N/m).
+controller:
+  scheme: ppi
+  antiwindup: conditioned
+  compliance_m_per_n: 5.0e-07
+  observer_input: auto
+  cascade:
+    pos_kp: 60.0
+    vel:
+      kp: 1600.0
+      ki: 48000.0
+      kd: 0.0
+      n: 100.0
+    vel_nested:
+      kp: 120.0
+      ki: 3600.0
+      kd: 0.0
+      n: 100.0
+    acc:
+      kp: 5.0
+      ki: 0.0
+      kd: 0.0
+      n: 100.0
+  schedule:
+    enabled: false
+    near_position_m: 0.002
+    near_pos_scale: 0.01
+    near_vel_scale: 0.01
+    drop_velocity_error: true
+    hold_velocity_m_s: 0.0005
+    hysteresis: 2.0
+    max_switch_jump_nm: 0.002
+  feedforward:
+    velocity_gain: 1.0
+    mass_kg: 13.0
+    coulomb_n: 4.0
+    viscous_ns_per_m: 20.0
+    sign_velocity_m_s: 0.0002
+  ffpid:
+    k_pos: 1.0
+    k_vel: 0.05
+    k_acc: 0.0
+    pid:
+      kp: 40000.0
+      ki: 200000.0
+      kd: 0.0
+      n: 100.0
+
+# the C^N torque split (SPEC §2): eps_th on the position error to the target (m),
+# eps_bw the full preload T_a - T_b at rest (N·m)
+split:
+  enabled: true
+  form: cosine
+  derivatives:
+  - 0
+  weights:
+  - 1.0
+  - 1.0
+  - 1.0
+  eps_th: 0.001
+  eps_bw: 0.05
+  reference: target
+
+# velocity/acceleration estimation from the encoders: difference | abg | kalman
+observer:
+  kind: difference
+  bandwidth_hz: 30.0
+  process_snap_std: 10.0
+  measurement_std_m: 2.214110552043723e-07
+  velocity_filter_hz: 200.0
+
+# what the controller believes of the mechanics and drives (the real cart's data)
+drives:
+  backend: direct
+  gear_ratio: 5.0
+  pinion_radius_m: 0.01
+  encoder_counts_per_turn: 8192
+  torque_max_nm: 0.5
+  rated_torque_nm: 0.25
+  torque_delay_cycles: 1
+
+# the simulated reference cart of SPEC §6 (only the simulation reads this section)
+plant:
+  mass_kg: 8.0
+  pinion_radius_m: 0.01
+  gear_ratio: 5.0
+  rotor_inertia_kgm2: 1.0e-05
+  torque_max_nm: 0.5
+  backlash_m: 0.0002
+  contact_stiffness_n_per_m: 1000000.0
+  contact_damping_ns_per_m: 200.0
+  coulomb_n: 4.0
+  static_n: 6.0
+  stribeck_velocity_m_s: 0.001
+  viscous_ns_per_m: 20.0
+  encoder_counts_per_turn: 8192
+  linear_scale_resolution_m: 0.0
+  noise_std_counts: 0.0
+  seed: 0
+  substeps: 8
+  motor_viscous_nms_per_rad: 0.0
+
+# how `dmcd simulate` judges a run, on the plant's true cart position
+simulation:
+  settle_tolerance_m: 3.0e-06
+  standstill_window_s: 0.5
+  after_move_s: 1.0
