@@ -24,8 +24,8 @@ controller:
   cascade:
     pos_kp: 60.0
     vel:
-      kp: 1600.0
-      ki: 48000.0
+      kp: 1200.0
+      ki: 36000.0
       kd: 0.0
       n: 100.0
     vel_nested:

@@ -18,6 +18,7 @@ from typing import Any
 from dmcd import plotting
 from dmcd.config import apply_overrides, load_yaml
 from dmcd.errors import ConfigError, PlanningError
+from dmcd.runtime.scenarios import SCENARIOS
 from dmcd.runtime.simulate import SimulationResult, simulate
 from dmcd.schema import Config
 
@@ -47,12 +48,20 @@ def add_simulate_parser(commands: Any, number: Any, negative_matcher: Any) -> No
         "e.g. --set split.eps_bw=0",
     )
     p.add_argument(
-        "--move", dest="x1", type=number, required=True, metavar="X1", help="target position in m"
+        "--scenario",
+        choices=sorted(SCENARIOS),
+        metavar="NAME",
+        help="a named scenario of the README, one of: "
+        + ", ".join(sorted(SCENARIOS))
+        + " (its move and --set overrides; --move, --from and --set still apply on top)",
     )
     p.add_argument(
-        "--from", dest="x0", type=number, default=0.05, metavar="X0",
-        help="start position in m (default 0.05)",
+        "--move", dest="x1", type=number, metavar="X1",
+        help="target position in m (required unless --scenario gives one)",
     )  # fmt: skip
+    p.add_argument(
+        "--from", dest="x0", type=number, metavar="X0", help="start position in m (default 0.05)"
+    )
     p.add_argument(
         "--duration", type=number, metavar="S",
         help="simulated time in s (default: the move + simulation.after_move_s)",
@@ -80,7 +89,13 @@ def run_simulate(args: argparse.Namespace) -> int:
     check_output("--plot", args.plot, PLOT_SUFFIXES)
     if args.plot is not None:
         plotting.require_matplotlib()
-    config = load_config(args.config, args.overrides)
+    scenario = SCENARIOS[args.scenario] if args.scenario else None
+    x1 = args.x1 if args.x1 is not None else (scenario.x1_m if scenario else None)
+    if x1 is None:
+        raise ConfigError("--move X1 is required (or a --scenario that gives the move)")
+    x0 = args.x0 if args.x0 is not None else (scenario.x0_m if scenario else 0.05)
+    preset = list(scenario.overrides) if scenario else []
+    config = load_config(args.config, preset + args.overrides)
     started = time.perf_counter()
     show = not args.quiet and sys.stderr.isatty()
 
@@ -89,7 +104,7 @@ def run_simulate(args: argparse.Namespace) -> int:
             print(f"\rsimulated {done * config.period_s:8.1f} s", end="", file=sys.stderr)
 
     try:
-        result = simulate(config, args.x1, args.x0, args.duration, progress if show else None)
+        result = simulate(config, x1, x0, args.duration, progress if show else None)
     except PlanningError as exc:
         raise ConfigError(str(exc)) from exc
     if show:

@@ -70,7 +70,7 @@ class CascadeConfig:
     """
 
     pos_kp: float = 60.0
-    vel: PidConfig = field(default_factory=lambda: PidConfig(kp=1600.0, ki=4.8e4))
+    vel: PidConfig = field(default_factory=lambda: PidConfig(kp=1200.0, ki=3.6e4))
     vel_nested: PidConfig = field(default_factory=lambda: PidConfig(kp=120.0, ki=3600.0))
     acc: PidConfig = field(default_factory=lambda: PidConfig(kp=5.0, ki=0.0))
 

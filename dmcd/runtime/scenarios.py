@@ -1,0 +1,89 @@
+"""Named simulation scenarios: the seed's claims as runs (README table, tests, benchmark).
+
+Each scenario is a move and a list of ``--set`` overrides on the reference cart's
+configuration, so that ``dmcd simulate --move X1 --from X0 --set ...`` reproduces it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from dmcd.config import apply_overrides
+from dmcd.runtime.simulate import SimulationResult, simulate
+from dmcd.schema import Config
+
+FIG3 = (0.05, 0.10)
+"""The seed's Figure 3 move in SI (m)."""
+
+WINDUP = (
+    "move.smax=1e7",  # third order: snap effectively unbounded, jerk-limited moves
+    "move.vmax=1.0",
+    "move.amax=45",  # more than the two motors give (≈ 36.5 m/s² at the lowered limit)
+    "move.jmax=3000",
+    "simulation.settle_tolerance_m=5e-5",  # settling judged on the oscillation's band
+)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One run: what it shows, the move (m) and the overrides."""
+
+    description: str
+    x0_m: float
+    x1_m: float
+    overrides: tuple[str, ...] = ()
+
+    def config(self, base: Config | None = None) -> Config:
+        return apply_overrides(base or Config(), list(self.overrides))
+
+    def run(self, base: Config | None = None) -> SimulationResult:
+        return simulate(self.config(base), self.x1_m, self.x0_m)
+
+    def command(self) -> str:
+        sets = "".join(f" --set {item}" for item in self.overrides)
+        return f"dmcd simulate --from {self.x0_m:g} --move {self.x1_m:g}{sets}"
+
+
+SCENARIOS: dict[str, Scenario] = {
+    "split": Scenario("Figure 3 move, C^N split on (the defaults)", *FIG3),
+    "no-split": Scenario("same cart, same gains, no preload", *FIG3, ("split.eps_bw=0",)),
+    "constant-preload": Scenario(
+        "permanent opposing preload of the same eps_bw", *FIG3, ("split.form=constant",)
+    ),
+    "split-vs-trajectory": Scenario(
+        "C^N split measured against the moving trajectory",
+        *FIG3,
+        ("split.reference=trajectory",),
+    ),
+    "schedule": Scenario(
+        "the seed's gain schedule (P gains x1/100 near the target)",
+        *FIG3,
+        ("controller.schedule.enabled=true",),
+    ),
+    "ppipi": Scenario(
+        "P-PI-PI with the alpha-beta-gamma observer",
+        *FIG3,
+        ("controller.scheme=ppipi", "observer.kind=abg", "observer.bandwidth_hz=60"),
+    ),
+    "ffpid": Scenario("the feed-forward PID scheme", *FIG3, ("controller.scheme=ffpid",)),
+    "windup-plain": Scenario(
+        "high I gain, third-order move beyond the torque limit, plain PI",
+        *FIG3,
+        (*WINDUP, "controller.cascade.vel.ki=8e4", "controller.antiwindup=off"),
+    ),
+    "windup-conditioned": Scenario(
+        "the same with conditioned anti-windup",
+        *FIG3,
+        (*WINDUP, "controller.cascade.vel.ki=8e4", "controller.antiwindup=conditioned"),
+    ),
+    "windup-plain-high": Scenario(
+        "I gain 1.6e5: plain PI's oscillation grows without bound",
+        *FIG3,
+        (*WINDUP, "controller.cascade.vel.ki=1.6e5", "controller.antiwindup=off"),
+    ),
+    "windup-conditioned-high": Scenario(
+        "the same with conditioned anti-windup",
+        *FIG3,
+        (*WINDUP, "controller.cascade.vel.ki=1.6e5", "controller.antiwindup=conditioned"),
+    ),
+}
