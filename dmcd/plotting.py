@@ -94,24 +94,20 @@ def plot_trajectory(traj: Trajectory, limits: Limits, path: str | Path) -> None:
     fig.savefig(path, dpi=120)
 
 
-SIM_PANELS = (
-    ("x", "x_ref", "position error [µm]"),
-    ("v", "v_ref", "v [m/s]"),
-    ("a", "a_ref", "a [m/s²]"),
-)
-
-
 def plot_simulation(result: Any, path: str | Path) -> None:
     """Position, velocity, acceleration against their references and both motor torques.
 
     The position panel shows the true cart position and the measured one as errors to the
-    target (µm), since at micrometre accuracy the curves would otherwise coincide.
+    target (µm), since at micrometre accuracy the curves would otherwise coincide. The
+    true velocity and acceleration (the latter differenced from the plant's velocity over
+    10 ms) are drawn over the observer's estimates, which carry the encoder quantisation.
     """
     import numpy as np
 
     cols = {name: i for i, name in enumerate(result.columns)}
     data = np.asarray(result.rows, dtype=float)
     t = data[:, cols["t"]]
+    period = float(t[1] - t[0]) if len(t) > 1 else 1e-3
     fig = _figure()
     axes = fig.subplots(5, 1, sharex=True, height_ratios=(1.0, 1.0, 1.0, 1.0, 1.3))
     x1 = result.x1_m
@@ -127,9 +123,18 @@ def plot_simulation(result: Any, path: str | Path) -> None:
     ax.set_ylim(-50.0, 50.0)
     ax.set_ylabel("x − x₁ [µm]")
     ax.legend(loc="upper right", fontsize=8)
-    for ax, (name, ref, label) in zip(axes[2:4], SIM_PANELS[1:], strict=True):
+    v_true = data[:, cols["v_true"]]
+    window = max(1, round(0.01 / period))
+    a_true = np.convolve(np.gradient(v_true, period), np.ones(window) / window, mode="same")
+    for ax, est, ref, truth, label in (
+        (axes[2], "v", "v_ref", v_true, "v [m/s]"),
+        (axes[3], "a", "a_ref", a_true, "a [m/s²]"),
+    ):
+        ax.plot(t, data[:, cols[est]], color="C2", linewidth=0.5, alpha=0.35, label="observer")
+        ax.plot(t, truth, color="C0", linewidth=1.0, label="true")
         ax.plot(t, data[:, cols[ref]], color="k", linestyle="--", linewidth=1.0, label=ref)
-        ax.plot(t, data[:, cols[name]], color="C2", linewidth=0.8, label=f"{name} (observer)")
+        span = max(float(np.max(np.abs(data[:, cols[ref]]))), float(np.percentile(abs(truth), 99)))
+        ax.set_ylim(-1.5 * span - 1e-9, 1.5 * span + 1e-9)
         ax.set_ylabel(label)
         ax.legend(loc="upper right", fontsize=8)
     ax = axes[4]

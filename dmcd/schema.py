@@ -54,6 +54,7 @@ class DrivesConfig:
     torque_max_nm: float = 0.5
     rated_torque_nm: float = 0.25
     torque_delay_cycles: int = 1
+    linear_scale_resolution_m: float = 0.0
 
     def __post_init__(self) -> None:
         _positive("gear_ratio", self.gear_ratio, "")
@@ -63,6 +64,11 @@ class DrivesConfig:
         if not 1 <= self.encoder_counts_per_turn <= 1 << 30:
             raise ConfigError(
                 f"encoder_counts_per_turn must be in [1, 2^30], got {self.encoder_counts_per_turn}"
+            )
+        r = self.linear_scale_resolution_m
+        if not (isinstance(r, int | float) and math.isfinite(r) and 0.0 <= r <= 1e-3):
+            raise ConfigError(
+                f"linear_scale_resolution_m must be in [0, 1e-3] m (0 = no scale), got {r!r}"
             )
         if self.torque_delay_cycles not in (0, 1):
             raise ConfigError(
@@ -75,6 +81,7 @@ class DrivesConfig:
             metres_per_count=2.0 * math.pi * d / (n * self.encoder_counts_per_turn),
             force_per_torque=n / d,
             torque_max_nm=self.torque_max_nm,
+            scale_resolution_m=self.linear_scale_resolution_m,
         )
 
 
@@ -110,3 +117,14 @@ class Config:
         p = self.period_s
         if not (isinstance(p, float | int) and math.isfinite(p) and 1e-5 <= p <= 0.1):
             raise ConfigError(f"period_s must be in [1e-5, 0.1] s, got {p!r}")
+        drives = self.drives
+        if self.controller.position_source == "scale" and drives.linear_scale_resolution_m <= 0:
+            raise ConfigError(
+                "controller.position_source: scale needs drives.linear_scale_resolution_m > 0 "
+                "(the cart's linear scale)"
+            )
+        if self.split.enabled and self.split.eps_bw >= 2.0 * drives.torque_max_nm:
+            raise ConfigError(
+                f"split.eps_bw must be < 2·drives.torque_max_nm = {2.0 * drives.torque_max_nm:g} "
+                f"N·m (each motor carries half the preload), got {self.split.eps_bw!r}"
+            )

@@ -17,6 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from dmcd.config import apply_overrides
 from dmcd.control.cascade import HOLD, MOVE, NEAR, Cascade, CascadeConfig, ScheduleConfig
 from dmcd.control.feedforward import FeedForward, FeedForwardConfig, FfPid, FfPidConfig
 from dmcd.control.loop import ControlLoop
@@ -238,7 +239,7 @@ def test_switch_into_near_by_hand() -> None:
     assert c.zone == NEAR
     assert old - out_near == pytest.approx(2e-3 * FPT, rel=1e-12)  # limited to 1 N
     assert c.last_jump_n == pytest.approx(out_near - old, rel=1e-12)
-    assert abs(out_near - out_move) < 5.0  # and not the ≈ 80 N the gain change would give
+    assert abs(out_near - out_move) < 5.0  # not the tens of N the gain change would give
 
 
 # -- what the zones compute ---------------------------------------------------------------
@@ -733,11 +734,39 @@ def test_overshoot_has_the_direction_of_the_move(x0: float, x1: float) -> None:
     assert result.rows[0][i] == x0
 
 
-@pytest.mark.xfail(strict=True, reason="bug: settle_time is 0.0 when the run ends mid-move")
 def test_settle_time_is_none_when_the_run_ends_before_the_move() -> None:
     result = simulate(Config(), 0.1, 0.05, 0.5)  # 0.5 s of a 4.2 s move
     assert abs(result.metrics["final_error"]) > 0.04
     assert result.metrics["settle_time"] is None
+
+
+def test_observer_command_input_follows_the_torque_delay() -> None:
+    """P-PI-PI predicts with the force that acted over the last period: one cycle older
+    with a synchronous RPDO (delay 1) than with torques that act at once (delay 0)."""
+    sets = ["controller.scheme=ppipi", "observer.kind=abg"]
+    for delay in (0, 1):
+        config = apply_overrides(Config(), [*sets, f"drives.torque_delay_cycles={delay}"])
+
+        def a_hat(prev_n: float, last_n: float, config: Config = config) -> float:
+            loop = build_loop(config)
+            loop.step(0.0, 1000, 1000)
+            loop.force_prev_n, loop.force_n = prev_n, last_n  # forces of cycles k-2, k-1
+            loop.step(1e-3, 1000, 1000)
+            return loop.a_hat
+
+        base = a_hat(0.0, 0.0)
+        older, newer = a_hat(130.0, 0.0), a_hat(0.0, 130.0)
+        if delay:
+            assert older != base and newer == base
+        else:
+            assert newer != base and older == base
+
+
+def test_eps_bw_beyond_the_torque_limit_names_the_key() -> None:
+    with pytest.raises(ConfigError, match=r"split\.eps_bw must be < 2·drives\.torque_max_nm"):
+        apply_overrides(Config(), ["split.eps_bw=1.0"])
+    with pytest.raises(ConfigError, match="delay_cycles"):
+        DirectDrives(CartParams(), 0.0, 1e-3, True)  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize(

@@ -12,6 +12,7 @@ from typing import Any
 import pytest
 
 from dmcd.config import apply_overrides
+from dmcd.errors import ConfigError
 from dmcd.runtime.scenarios import SCENARIOS
 from dmcd.runtime.simulate import SimulationResult, simulate
 from dmcd.schema import Config
@@ -106,3 +107,15 @@ def test_the_alternative_schemes_hold_the_target_to_micrometres() -> None:
         m = metrics(name)
         assert abs(m["final_error"]) <= 5 * UM, name
         assert m["rms_error_standstill"] <= 5 * UM, name
+
+
+def test_a_linear_scale_sees_the_cart_through_the_backlash_without_a_preload() -> None:
+    m = metrics("linear-scale")
+    assert m["settle_time"] is not None
+    assert abs(m["final_error"]) <= 1 * UM
+    assert m["rms_error_standstill"] <= 1 * UM
+
+
+def test_position_source_scale_needs_a_scale() -> None:
+    with pytest.raises(ConfigError, match=r"drives\.linear_scale_resolution_m"):
+        apply_overrides(Config(), ["controller.position_source=scale"])

@@ -7,6 +7,7 @@ telemetry row. No clock, no I/O: the runner owns those.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
@@ -36,6 +37,9 @@ class ControllerConfig:
     # commanded force / mass (what P-PI-PI needs: its loop closes through the estimate),
     # or none; auto = command for ppipi, reference otherwise
     observer_input: Literal["auto", "reference", "command", "none"] = "auto"
+    # where the position comes from: the mean of the two motor encoders (SPEC §6), or the
+    # cart's linear scale when it has one (drives.linear_scale_resolution_m > 0)
+    position_source: Literal["motors", "scale"] = "motors"
     cascade: CascadeConfig = field(default_factory=CascadeConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     feedforward: FeedForwardConfig = field(default_factory=FeedForwardConfig)
@@ -49,6 +53,7 @@ class Mechanics:
     metres_per_count: float
     force_per_torque: float  # n/d, N at the cart per N·m of motor torque
     torque_max_nm: float
+    scale_resolution_m: float = 0.0  # the cart's linear scale, 0 = none
 
 
 class ControlLoop:
@@ -61,6 +66,7 @@ class ControlLoop:
         observer: ObserverConfig,
         mechanics: Mechanics,
         period_s: float,
+        torque_delay_cycles: int = 1,
     ) -> None:
         self.config = controller
         self.mech = mechanics
@@ -85,6 +91,8 @@ class ControlLoop:
         self.ff = FeedForward(controller.feedforward)
         self.half_mpc = 0.5 * mechanics.metres_per_count
         self.compliance = controller.compliance_m_per_n
+        self.use_scale = controller.position_source == "scale"
+        self.half_scale = 0.5 * mechanics.scale_resolution_m
         source = controller.observer_input
         if source == "auto":
             source = "command" if controller.scheme == "ppipi" else "reference"
@@ -92,6 +100,7 @@ class ControlLoop:
         mass = controller.feedforward.mass_kg
         self.inv_mass = 1.0 / mass if mass > 0.0 else 0.0
         self.force_prev_n = 0.0
+        self.torque_delay_cycles = torque_delay_cycles
         self.reference: Reference | None = None
         self.ref_t0_s = 0.0
         self.ref_end_s = 0.0  # the move's end time; inf for a reference function
@@ -129,10 +138,22 @@ class ControlLoop:
 
     # -- the cycle --------------------------------------------------------------------------
 
-    def step(self, t_s: float, counts_a: int, counts_b: int) -> tuple[float, float]:
-        """One cycle at time ``t_s``: the two motor torques (N·m) from the two encoders."""
-        # a count stands for the interval [c, c+1): its centre is the unbiased position
-        x = (counts_a + counts_b + 1) * self.half_mpc
+    def step(
+        self, t_s: float, counts_a: int, counts_b: int, scale_m: float = math.nan
+    ) -> tuple[float, float]:
+        """One cycle at time ``t_s``: the two motor torques (N·m) from the two encoders.
+
+        ``scale_m``: the cart's linear scale reading (NaN without one); used instead of the
+        encoders with ``position_source: scale`` whenever it is finite.
+        """
+        if self.use_scale and scale_m == scale_m:
+            # the scale sees the cart itself: no gear deflection to remove
+            x = scale_m + self.half_scale
+            deflection = 0.0
+        else:
+            # a count stands for the interval [c, c+1): its centre is the unbiased position
+            x = (counts_a + counts_b + 1) * self.half_mpc
+            deflection = self.compliance
         if not self.initialised:
             self.observer.reset(x)
             self.initialised = True
@@ -149,8 +170,9 @@ class ControlLoop:
         if mode == 1:
             u_acc = a_ref
         elif mode == 2:
-            # the force that acted over the last period (one cycle of transport delay)
-            u_acc = self.force_prev_n * self.inv_mass
+            # the force that acted over the last period: computed one or two cycles ago
+            force = self.force_prev_n if self.torque_delay_cycles else self.force_n
+            u_acc = force * self.inv_mass
         else:
             u_acc = 0.0
         x_hat, v_hat, a_hat = self.observer.update(x, u_acc)
@@ -158,7 +180,7 @@ class ControlLoop:
         settling = t_s >= self.ref_end_s
         lim = self.limit_n
         # the gear contacts deflect under the cart's force: the motors lead the cart by F/2k
-        e_pos = x_ref - (x - self.compliance * self.force_n)
+        e_pos = x_ref - (x - deflection * self.force_n)
         if self.scheme == "ffpid":
             offset = self.ff.force_n(v_ref, a_ref)
             force = offset + self.ffpid.force_n(e_pos, v_ref - v_hat, a_ref - a_hat, offset, lim)

@@ -7,6 +7,8 @@ act at once, over the period that follows the cycle that computed them.
 
 from __future__ import annotations
 
+import math
+
 from dmcd.drives.interface import Feedback
 from dmcd.errors import ConfigError
 from dmcd.plant import Cart, CartParams
@@ -18,7 +20,7 @@ class DirectDrives:
     def __init__(
         self, params: CartParams, x0_m: float, period_s: float, delay_cycles: int = 1
     ) -> None:
-        if delay_cycles not in (0, 1):
+        if type(delay_cycles) is not int or delay_cycles not in (0, 1):
             raise ConfigError(f"delay_cycles must be 0 or 1, got {delay_cycles!r}")
         self.cart = Cart(params, x0_m)
         self.period_s = period_s
@@ -35,7 +37,8 @@ class DirectDrives:
             self.active = self.pending
         self.started = True
         counts_a, counts_b = self.cart.encoder_counts()
-        return Feedback(t_s, counts_a, counts_b, True)
+        scale = self.cart.linear_scale_m()
+        return Feedback(t_s, counts_a, counts_b, True, math.nan if scale is None else scale)
 
     def command(self, tau_a_nm: float, tau_b_nm: float) -> None:
         self.pending = (tau_a_nm, tau_b_nm)

@@ -6,16 +6,22 @@ backend and the bus backend are interchangeable under the same runner.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple, Protocol
 
 
 class Feedback(NamedTuple):
-    """Both drives' encoders latched at the cycle's SYNC; ``ok`` is False if one is missing."""
+    """Both drives' encoders latched at the cycle's SYNC; ``ok`` is False if one is missing.
+
+    ``scale_m`` is the cart's linear scale (m, floored to its resolution) when the cart has
+    one, NaN otherwise.
+    """
 
     t_s: float
     counts_a: int
     counts_b: int
     ok: bool
+    scale_m: float = math.nan
 
 
 class DrivePair(Protocol):

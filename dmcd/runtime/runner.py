@@ -46,7 +46,7 @@ class Runner:
         """One control cycle at ``t_s``."""
         loop = self.loop
         fb = self.drives.sync(t_s)
-        tau_a, tau_b = loop.step(t_s, fb.counts_a, fb.counts_b)
+        tau_a, tau_b = loop.step(t_s, fb.counts_a, fb.counts_b, fb.scale_m)
         self.drives.command(tau_a, tau_b)
         truth = self.truth() if self.truth is not None else NO_TRUTH
         self.telemetry.append(

@@ -66,6 +66,16 @@ SCENARIOS: dict[str, Scenario] = {
         ("controller.scheme=ppipi", "observer.kind=abg", "observer.bandwidth_hz=60"),
     ),
     "ffpid": Scenario("the feed-forward PID scheme", *FIG3, ("controller.scheme=ffpid",)),
+    "linear-scale": Scenario(
+        "a 0.1 µm linear scale on the cart as the position, no preload",
+        *FIG3,
+        (
+            "plant.linear_scale_resolution_m=1e-7",
+            "drives.linear_scale_resolution_m=1e-7",
+            "controller.position_source=scale",
+            "split.eps_bw=0",
+        ),
+    ),
     "windup-plain": Scenario(
         "high I gain, third-order move beyond the torque limit, plain PI",
         *FIG3,

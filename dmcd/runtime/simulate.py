@@ -41,6 +41,7 @@ def build_loop(config: Config) -> ControlLoop:
         config.observer,
         config.drives.mechanics(),
         config.period_s,
+        config.drives.torque_delay_cycles,
     )
 
 
@@ -104,8 +105,9 @@ def summarise(
     for k, row in enumerate(rows):
         if row[it] >= t_end - 1e-12 and abs(row[ix] - x1_m) > tol:
             last_out = k
-    if last_out == len(rows) - 1:
-        settle: float | None = None
+    settle: float | None
+    if last_out == len(rows) - 1 or rows[-1][it] < t_end - 1e-12:
+        settle = None  # outside at the end, or the run ended before the move did
     elif last_out < 0:
         settle = 0.0
     else:
