@@ -680,7 +680,11 @@ def test_runner_rows_and_lockstep_time() -> None:
     assert done == [1000, 2000]
     assert [row[0] for row in rows] == [k * T for k in range(2600)]
     assert len(rows[0]) == len(COLUMNS)
-    assert all(math.isnan(v) for v in rows[-1][COLUMNS.index("x_true") :])
+    truth = slice(COLUMNS.index("x_true"), COLUMNS.index("gap_b") + 1)
+    assert all(math.isnan(v) for v in rows[-1][truth])
+    pid = loop.inner_pid
+    assert rows[-1][COLUMNS.index("i_term")] == pid.i_term
+    assert rows[-1][COLUMNS.index("p_term")] == pid.p_term
     # held at rest at the start position: the loop's hold, torques summing to u
     i = {name: j for j, name in enumerate(COLUMNS)}
     for row in rows:

@@ -14,7 +14,7 @@ from typing import Literal, Protocol
 from dmcd.control.cascade import MOVE, Cascade, CascadeConfig, ScheduleConfig
 from dmcd.control.feedforward import FeedForward, FeedForwardConfig, FfPid, FfPidConfig
 from dmcd.control.observer import Observer, ObserverConfig
-from dmcd.control.pid import AntiWindup
+from dmcd.control.pid import AntiWindup, Pid
 from dmcd.control.split import CnSplit, SplitConfig
 
 State = tuple[float, float, float, float]
@@ -197,6 +197,13 @@ class ControlLoop:
             tau_a, tau_b, f = self.splitter.split(u, x - x_ref, v_hat - v_ref, a_hat - a_ref)
         self.tau_a_nm, self.tau_b_nm, self.preload_nm = tau_a, tau_b, f
         return tau_a, tau_b
+
+    @property
+    def inner_pid(self) -> Pid:
+        """The PID whose output is the force (for the P, I and D terms in telemetry)."""
+        if self.scheme == "ffpid":
+            return self.ffpid.pid
+        return self.cascade.acc if self.cascade.nested else self.cascade.vel
 
     @property
     def zone(self) -> int:

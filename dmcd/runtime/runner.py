@@ -14,9 +14,11 @@ from dmcd.runtime.telemetry import Telemetry
 
 COLUMNS = (
     "t", "x_ref", "v_ref", "a_ref", "x", "v", "u", "tau_a", "tau_b",
-    "a", "preload", "zone", "x_true", "v_true", "gap_a", "gap_b",
+    "a", "preload", "zone", "x_true", "v_true", "gap_a", "gap_b", "p_term", "i_term",
+    "d_term",
 )  # fmt: skip
-"""Telemetry columns (SI; x, v, a are the controller's measurement and estimates)."""
+"""Telemetry columns (SI; x, v, a are the controller's measurement and estimates; the
+P, I and D terms are those of the PID that outputs the force, in its own units)."""
 
 Truth = Callable[[], tuple[float, float, float, float]]
 """The simulated plant's true (x, v, gap_a, gap_b) at the cycle's SYNC."""
@@ -40,6 +42,7 @@ class Runner:
         self.period_s = period_s
         self.telemetry = telemetry
         self.truth = truth
+        self.pid = loop.inner_pid
         self.k = 0
 
     def cycle(self, t_s: float) -> None:
@@ -49,6 +52,7 @@ class Runner:
         tau_a, tau_b = loop.step(t_s, fb.counts_a, fb.counts_b, fb.scale_m)
         self.drives.command(tau_a, tau_b)
         truth = self.truth() if self.truth is not None else NO_TRUTH
+        pid = self.pid
         self.telemetry.append(
             (
                 t_s,
@@ -64,6 +68,9 @@ class Runner:
                 loop.preload_nm,
                 float(loop.zone),
                 *truth,
+                pid.p_term,
+                pid.i_term,
+                pid.d_term,
             )
         )
         self.k += 1
