@@ -127,9 +127,9 @@ def main(argv: list[str] | None = None) -> int:
     cases["controller step, P-PI + difference observer + split"] = lambda: timed_calls(ctrl)
     cases["controller step, P-PI-PI + abg observer + split"] = lambda: timed_calls(ctrl3)
     subs = base.plant.substeps
-    p8, p32 = plant_calls(base, subs), plant_calls(base, 32)
-    cases[f"plant step, 1 ms at {subs} substeps"] = lambda: timed_calls(p8)
-    cases["plant step, 1 ms at 32 substeps"] = lambda: timed_calls(p32)
+    p_default, p_fine = plant_calls(base, subs), plant_calls(base, 4 * subs)
+    cases[f"plant step, 1 ms at {subs} substeps (default)"] = lambda: timed_calls(p_default)
+    cases[f"plant step, 1 ms at {4 * subs} substeps"] = lambda: timed_calls(p_fine)
     cases["lockstep Figure 3 run (direct backend)"] = lambda: lockstep(base)
     report: dict[str, Any] = {
         "python": platform.python_version(),

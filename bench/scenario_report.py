@@ -28,12 +28,16 @@ from dmcd.schema import Config
 UM = 1e6
 
 
-def fmt_settle(value: float | None) -> str:
-    return "never" if value is None else f"{value:.3f} s"
+def fmt_settle(value: float | None, band_m: float) -> str:
+    text = "never" if value is None else f"{value:.3f} s"
+    return (
+        text if band_m == Config().simulation.settle_tolerance_m else f"{text} ({band_m * UM:g} µm)"
+    )
 
 
-def run(name: str) -> tuple[str, dict[str, Any]]:
-    return name, SCENARIOS[name].run().metrics
+def run(name: str) -> tuple[str, dict[str, Any], float]:
+    scenario = SCENARIOS[name]
+    return name, scenario.run().metrics, scenario.config().simulation.settle_tolerance_m
 
 
 def windup_case(params: tuple[float, float, float]) -> tuple[Any, ...]:
@@ -57,7 +61,7 @@ def accuracy_case(params: tuple[float, int]) -> tuple[Any, ...]:
 
 
 def sweep(pool: ProcessPoolExecutor) -> None:
-    grid = list(itertools.product([36, 40, 45], [3000, 5000], [5e4, 6e4, 7e4, 8e4]))
+    grid = list(itertools.product([36, 40, 45], [3000, 5000], [4e4, 5e4, 6e4, 8e4]))
     bounded, diverged, faster2, smaller = [], 0, 0, 0
     for _, (s0, o0), (s1, o1) in pool.map(windup_case, grid):
         smaller += o1 < o0
@@ -69,16 +73,16 @@ def sweep(pool: ProcessPoolExecutor) -> None:
         faster2 += ratio >= 2.0
     print(
         f"\nanti-windup sweep, {len(grid)} third-order moves 0.05 → 0.10 m (amax 36–45 m/s², "
-        f"jmax 3000–5000 m/s³, ki 5e4–8e4): conditioned overshoots less in {smaller}/{len(grid)}; "
+        f"jmax 3000–5000 m/s³, ki 4e4–8e4): conditioned overshoots less in {smaller}/{len(grid)}; "
         f"plain PI diverges in {diverged} where conditioned settles; in the other "
         f"{len(bounded)} conditioned settles {statistics.median(bounded):.2f}× faster "
         f"(median; min {min(bounded):.2f}, max {max(bounded):.2f}; ≥ 2× in {faster2})"
     )
     moves = [0.0501, 0.051, 0.055, 0.06, 0.08, 0.10, 0.15, 0.049, 0.04, 0.0, -0.05]
     print("\nsplit accuracy over moves from 0.05 m (true final error / rms last 0.5 s, µm):\n")
-    print("| x1 [m] | 8 substeps | 32 substeps |")
+    print("| x1 [m] | 16 substeps (default) | 64 substeps |")
     print("|---:|---:|---:|")
-    cases = list(pool.map(accuracy_case, itertools.product(moves, [8, 32])))
+    cases = list(pool.map(accuracy_case, itertools.product(moves, [16, 64])))
     for x1 in moves:
         cells = [
             f"{fin * UM:+.2f} / {rms * UM:.2f}" + ("" if settle is not None else " (never)")
@@ -96,9 +100,10 @@ def main(argv: list[str] | None = None) -> int:
           "(true / measured) | ∫τ² dt | peak τ |")  # fmt: skip
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     with ProcessPoolExecutor(2) as pool:
-        for name, m in pool.map(run, SCENARIOS):
+        for name, m, band in pool.map(run, SCENARIOS):
             print(
-                f"| `{name}` | {fmt_settle(m['settle_time'])} | {m['final_error'] * UM:+.2f} µm "
+                f"| `{name}` | {fmt_settle(m['settle_time'], band)} "
+                f"| {m['final_error'] * UM:+.2f} µm "
                 f"| {m['rms_error_standstill'] * UM:.2f} µm | {m['overshoot'] * UM:.1f} µm "
                 f"| {m['rms_following_error'] * UM:.1f} / "
                 f"{m['rms_following_error_measured'] * UM:.2f} µm "

@@ -21,6 +21,7 @@ controller:
   antiwindup: conditioned
   compliance_m_per_n: 5.0e-07
   observer_input: auto
+  position_source: motors
   cascade:
     pos_kp: 60.0
     vel:
@@ -30,11 +31,11 @@ controller:
       n: 100.0
     vel_nested:
       kp: 120.0
-      ki: 3600.0
+      ki: 2400.0
       kd: 0.0
       n: 100.0
     acc:
-      kp: 5.0
+      kp: 8.0
       ki: 0.0
       kd: 0.0
       n: 100.0
@@ -55,11 +56,11 @@ controller:
     sign_velocity_m_s: 0.0002
   ffpid:
     k_pos: 1.0
-    k_vel: 0.05
+    k_vel: 0.02
     k_acc: 0.0
     pid:
-      kp: 40000.0
-      ki: 200000.0
+      kp: 80000.0
+      ki: 800000.0
       kd: 0.0
       n: 100.0
 
@@ -95,6 +96,7 @@ drives:
   torque_max_nm: 0.5
   rated_torque_nm: 0.25
   torque_delay_cycles: 1
+  linear_scale_resolution_m: 0.0
 
 # the simulated reference cart of SPEC §6 (only the simulation reads this section)
 plant:
@@ -114,7 +116,7 @@ plant:
   linear_scale_resolution_m: 0.0
   noise_std_counts: 0.0
   seed: 0
-  substeps: 8
+  substeps: 16
   motor_viscous_nms_per_rad: 0.0
 
 # how `dmcd simulate` judges a run, on the plant's true cart position

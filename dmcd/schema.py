@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from dmcd.control.loop import ControllerConfig, Mechanics
-from dmcd.control.observer import ObserverConfig
+from dmcd.control.observer import Observer, ObserverConfig
 from dmcd.control.split import SplitConfig
 from dmcd.errors import ConfigError
 from dmcd.plant import CartParams
@@ -118,6 +118,10 @@ class Config:
         if not (isinstance(p, float | int) and math.isfinite(p) and 1e-5 <= p <= 0.1):
             raise ConfigError(f"period_s must be in [1e-5, 0.1] s, got {p!r}")
         drives = self.drives
+        try:  # the observer's bounds depend on the period
+            Observer(self.observer, p)
+        except ConfigError as exc:
+            raise ConfigError(f"observer.{exc}") from exc
         if self.controller.position_source == "scale" and drives.linear_scale_resolution_m <= 0:
             raise ConfigError(
                 "controller.position_source: scale needs drives.linear_scale_resolution_m > 0 "

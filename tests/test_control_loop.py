@@ -318,7 +318,7 @@ def test_nested_with_zero_errors_is_the_model_feedforward(v_ref: float, a_ref: f
     assert math.isclose(out, want, rel_tol=1e-12, abs_tol=1e-12)
 
 
-@pytest.mark.parametrize("antiwindup", ["conditioned", "off"])
+@pytest.mark.parametrize("antiwindup", ["conditioned", "conditional", "off"])
 def test_nested_velocity_integrator_under_acc_saturation(antiwindup: str) -> None:
     c = cascade(nested=True, antiwindup=antiwindup, enabled=False)
     lim = 10.0
@@ -330,10 +330,11 @@ def test_nested_velocity_integrator_under_acc_saturation(antiwindup: str) -> Non
         assert c.force_n(*big, False, lim) == lim
         assert c.acc.saturated
         held.append(c.vel.i_term)
-    if antiwindup == "conditioned":
+    ki = CascadeConfig().vel_nested.ki
+    if antiwindup != "off":  # e_v pushes into the saturation: both schemes hold
         assert held == [held[0]] * len(held)
     else:
-        step = 3600.0 * T * 60.0 * 1e-2  # ki·T·e_v with e_v = pos_kp·e_pos
+        step = ki * T * 60.0 * 1e-2  # ki·T·e_v with e_v = pos_kp·e_pos
         assert [b - a for a, b in itertools.pairwise(held)] == pytest.approx([step] * 5, rel=1e-9)
     # out of saturation the integrator runs again
     small = (1e-6, 0.0, 0.0, 0.0, 0.0)
@@ -341,7 +342,23 @@ def test_nested_velocity_integrator_under_acc_saturation(antiwindup: str) -> Non
     before = c.vel.i_term
     c.force_n(*small, False, 1e6)
     assert not c.acc.saturated
-    assert c.vel.i_term == pytest.approx(before + 3600.0 * T * 60.0 * 1e-6, rel=1e-9)
+    assert c.vel.i_term == pytest.approx(before + ki * T * 60.0 * 1e-6, rel=1e-9)
+
+
+@pytest.mark.parametrize(("antiwindup", "moves"), [("conditioned", False), ("conditional", True)])
+def test_nested_conditional_integrates_when_the_error_pulls_out(
+    antiwindup: str, moves: bool
+) -> None:
+    """Saturated high by a large a_ref while e_v < 0: only the sign-aware scheme integrates."""
+    c = cascade(nested=True, antiwindup=antiwindup, enabled=False)
+    lim = 10.0
+    pulling = (-1e-4, 0.0, 5.0, 0.0, 0.0)  # ahead of the reference, but a_ref saturates
+    c.force_n(*pulling, False, lim)
+    assert c.acc.sat_sign == 1
+    before = c.vel.i_term
+    c.force_n(*pulling, False, lim)
+    assert c.acc.sat_sign == 1
+    assert (c.vel.i_term < before) is moves
 
 
 def test_reset_preloads_the_innermost_integrator() -> None:
@@ -790,3 +807,113 @@ def test_simulate_rejects_bad_input(
 ) -> None:
     with pytest.raises(ConfigError, match=option):
         simulate(Config(), x1, x0, duration)
+
+
+class _Move:
+    """A stand-in trajectory: summarise reads only the duration."""
+
+    duration = 1.0
+
+
+def _rows(x_true: list[float], period: float = 0.1) -> list[tuple[float, ...]]:
+    rows = []
+    for k, x in enumerate(x_true):
+        row = [0.0] * len(COLUMNS)
+        row[COLUMNS.index("t")] = k * period
+        row[COLUMNS.index("x_true")] = x
+        row[COLUMNS.index("x")] = x
+        row[COLUMNS.index("x_ref")] = 1.0
+        row[COLUMNS.index("tau_a")] = 0.1
+        row[COLUMNS.index("tau_b")] = -0.2
+        rows.append(tuple(row))
+    return rows
+
+
+def test_summarise_on_hand_built_rows() -> None:
+    """settle_time, the tail window, overshoot and energy against hand-computed values."""
+    from dmcd.runtime.simulate import summarise
+
+    cfg = apply_overrides(
+        Config(),
+        ["period_s=0.1", "simulation.settle_tolerance_m=0.01", "simulation.standstill_window_s=0.3",
+         "observer.velocity_filter_hz=1"],
+    )  # fmt: skip
+    loop = build_loop(cfg)
+    # t = 0.0 … 2.0 s; the move ends at 1.0 s; outside the 1 cm band last at t = 1.3 s
+    x = [0.0] * 5 + [0.5, 0.9, 1.02, 1.05, 0.98, 1.0, 1.0, 0.97, 1.03, 1.005, 1.0, 1.0, 0.999,
+                     1.001, 1.0, 1.0]  # fmt: skip
+    m = summarise(_rows(x), _Move(), 0.0, 1.0, cfg, loop)  # type: ignore[arg-type]
+    assert m["settle_time"] == pytest.approx(1.4 - 1.0)  # first sample inside for good
+    assert m["overshoot"] == pytest.approx(0.05)
+    assert m["final_error"] == 0.0
+    tail = [v - 1.0 for v in x[18:]]  # t > 2.0 − 0.3 s: the rows at 1.8, 1.9 and 2.0 s
+    assert m["rms_error_standstill"] == pytest.approx(math.sqrt(sum(e * e for e in tail) / 3))
+    assert m["energy"] == pytest.approx((0.1**2 + 0.2**2) * 0.1 * len(x))
+    # a move downwards: overshoot counts below the target
+    down = summarise(_rows([2.0 - v for v in x]), _Move(), 2.0, 1.0, cfg, loop)  # type: ignore[arg-type]
+    assert down["overshoot"] == pytest.approx(0.05)
+    # never inside at the end: null; always inside after the move: 0
+    assert summarise(_rows([*x[:-1], 1.2]), _Move(), 0.0, 1.0, cfg, loop)["settle_time"] is None  # type: ignore[arg-type]
+    inside = [0.0] * 10 + [1.0] * 11
+    assert summarise(_rows(inside), _Move(), 0.0, 1.0, cfg, loop)["settle_time"] == 0.0  # type: ignore[arg-type]
+
+
+def test_runner_without_feedback_repeats_then_drops_torque() -> None:
+    """A missing TPDO is not a measurement: the core is not stepped on stale counts."""
+
+    class Flaky(DirectDrives):
+        def __init__(self, *args: Any) -> None:
+            super().__init__(*args)
+            self.drop: set[int] = set()
+            self.k = 0
+            self.commands: list[tuple[float, float]] = []
+
+        def sync(self, t_s: float) -> Any:
+            fb = super().sync(t_s)
+            self.k += 1
+            return fb._replace(ok=False) if self.k - 1 in self.drop else fb
+
+        def command(self, tau_a_nm: float, tau_b_nm: float) -> None:
+            self.commands.append((tau_a_nm, tau_b_nm))
+            super().command(tau_a_nm, tau_b_nm)
+
+    cfg = Config()
+    drives = Flaky(cfg.plant, 0.05, T)
+    drives.drop = {10, 11, 20, 21, 22}
+    loop = build_loop(cfg)
+    runner = Runner(loop, drives, T, Telemetry(COLUMNS, 100), max_missed=3)
+    runner.run_lockstep(30)
+    c = drives.commands
+    assert c[10] == c[11] == c[9]  # repeated, not recomputed
+    assert c[12] != c[9]
+    assert runner.missed_total == 5
+    assert c[20] == c[21] == c[19] and c[22] == (0.0, 0.0)
+    assert runner.fault is not None and "3 cycles" in runner.fault
+    assert all(cmd == (0.0, 0.0) for cmd in c[22:])  # stays off once faulted
+
+
+def test_observer_reference_input_is_the_acceleration_that_acted() -> None:
+    """With ``observer_input: reference`` the observer gets a_ref of the cycle whose force
+    acted over the last period: k-2 with the default delay, k-1 without a delay."""
+    from dmcd.control.observer import Observer
+
+    class Ramp:
+        def sample(self, t: float) -> tuple[float, float, float, float]:
+            return (0.0, 0.0, float(round(t / T)), 0.0)  # a_ref = the cycle number
+
+    for delay, lag in ((1, 2), (0, 1)):
+        cfg = apply_overrides(
+            Config(), ["observer.kind=abg", "controller.observer_input=reference",
+                       f"drives.torque_delay_cycles={delay}"],
+        )  # fmt: skip
+        loop = build_loop(cfg)
+        loop.track(Ramp(), 0.0)
+        twin = Observer(cfg.observer, T)
+        counts = [1000, 1003, 1010, 1021, 1036, 1055, 1078]
+        for k, c in enumerate(counts):
+            loop.step(k * T, c, c)
+            x = (2 * c + 1) * 0.5 * cfg.drives.mechanics().metres_per_count
+            if k == 0:
+                twin.reset(x)
+            expected = twin.update(x, float(max(0, k - lag)))
+            assert (loop.x_hat, loop.v_hat, loop.a_hat) == expected, (delay, k)

@@ -55,7 +55,7 @@ def test_defaults_are_the_reference_cart_of_spec_6() -> None:
     )  # fmt: skip
     assert p.encoder_counts_per_turn == 8192
     assert (p.linear_scale_resolution_m, p.noise_std_counts, p.seed) == (0.0, 0.0, 0)
-    assert (p.substeps, p.motor_viscous_nms_per_rad) == (8, 0.0)
+    assert (p.substeps, p.motor_viscous_nms_per_rad) == (16, 0.0)
 
 
 def test_derived_quantities() -> None:

@@ -71,8 +71,8 @@ class CascadeConfig:
 
     pos_kp: float = 60.0
     vel: PidConfig = field(default_factory=lambda: PidConfig(kp=1200.0, ki=3.6e4))
-    vel_nested: PidConfig = field(default_factory=lambda: PidConfig(kp=120.0, ki=3600.0))
-    acc: PidConfig = field(default_factory=lambda: PidConfig(kp=5.0, ki=0.0))
+    vel_nested: PidConfig = field(default_factory=lambda: PidConfig(kp=120.0, ki=2400.0))
+    acc: PidConfig = field(default_factory=lambda: PidConfig(kp=8.0, ki=0.0))
 
     def __post_init__(self) -> None:
         check_gain("pos_kp", self.pos_kp)
@@ -161,8 +161,11 @@ class Cascade:
             return offset + self.vel.update(e_v, scale * g.kp, g.ki, g.kd, g.n, offset, limit_n)
         g = c.vel_nested
         ga = c.acc
-        # the velocity PI holds whenever the torque saturates (conditioned, one level out)
-        hold = self.acc.saturated and self.vel.antiwindup != "off"
+        # the torque saturates one level in: conditioned holds the velocity integrator,
+        # conditional holds it only while e_v would push further into that saturation
+        mode = self.vel.antiwindup
+        sat = self.acc.sat_sign
+        hold = sat != 0 and (mode == "conditioned" or (mode == "conditional" and sat * e_v > 0.0))
         if hold:
             i_saved = self.vel.i_term
         a_cmd = a_ref + self.vel.update(e_v, scale * g.kp, g.ki, g.kd, g.n)
@@ -213,9 +216,9 @@ class Cascade:
         return new_c + excess
 
     @staticmethod
-    def _state(pid: Pid) -> tuple[float, float, float, float, bool]:
-        return (pid.p_term, pid.i_term, pid.d_term, pid.prev_error, pid.saturated)
+    def _state(pid: Pid) -> tuple[float, float, float, float, bool, int]:
+        return (pid.p_term, pid.i_term, pid.d_term, pid.prev_error, pid.saturated, pid.sat_sign)
 
     @staticmethod
-    def _restore(pid: Pid, s: tuple[float, float, float, float, bool]) -> None:
-        pid.p_term, pid.i_term, pid.d_term, pid.prev_error, pid.saturated = s
+    def _restore(pid: Pid, s: tuple[float, float, float, float, bool, int]) -> None:
+        pid.p_term, pid.i_term, pid.d_term, pid.prev_error, pid.saturated, pid.sat_sign = s

@@ -64,9 +64,9 @@ class FfPidConfig:
     """
 
     k_pos: float = 1.0
-    k_vel: float = 0.05
+    k_vel: float = 0.02
     k_acc: float = 0.0
-    pid: PidConfig = field(default_factory=lambda: PidConfig(kp=4.0e4, ki=2.0e5, kd=0.0))
+    pid: PidConfig = field(default_factory=lambda: PidConfig(kp=8.0e4, ki=8.0e5, kd=0.0))
 
     def __post_init__(self) -> None:
         for name in ("k_pos", "k_vel", "k_acc"):

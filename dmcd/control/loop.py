@@ -100,6 +100,7 @@ class ControlLoop:
         mass = controller.feedforward.mass_kg
         self.inv_mass = 1.0 / mass if mass > 0.0 else 0.0
         self.force_prev_n = 0.0
+        self.a_ref_prev = self.a_ref_last = 0.0
         self.torque_delay_cycles = torque_delay_cycles
         self.reference: Reference | None = None
         self.ref_t0_s = 0.0
@@ -165,10 +166,13 @@ class ControlLoop:
             x_ref, v_ref, a_ref = self.target_m, 0.0, 0.0
         else:
             x_ref, v_ref, a_ref, _ = ref.sample(t_s - self.ref_t0_s)
+        self.a_ref_prev = self.a_ref_last  # a_ref of cycles k-2 and k-1
+        self.a_ref_last = self.a_ref
         self.x_ref, self.v_ref, self.a_ref = x_ref, v_ref, a_ref
         mode = self.observer_input
         if mode == 1:
-            u_acc = a_ref
+            # the planned acceleration the force acting over the last period was made for
+            u_acc = self.a_ref_prev if self.torque_delay_cycles else self.a_ref_last
         elif mode == 2:
             # the force that acted over the last period: computed one or two cycles ago
             force = self.force_prev_n if self.torque_delay_cycles else self.force_n

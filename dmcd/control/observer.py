@@ -10,7 +10,7 @@ Three estimators, all predict–correct with a constant gain, chosen by ``kind``
     poles of the error dynamics at ``z = exp(−2π·bandwidth_hz·T)`` (critically damped:
     no overshoot). Velocity has no lag on ramps and parabolas; acceleration lags like a
     third-order low pass, ≈ 3/(2π·f) (16 ms at 30 Hz).
-``kalman`` (default)
+``kalman``
     Steady-state Kalman filter: state [x, v, a, j], constant-jerk model driven by white
     snap of density ``process_snap_std`` (m/s⁴/√Hz), measurement noise
     ``measurement_std_m``. The poles are the Butterworth pattern of natural frequency
@@ -59,8 +59,10 @@ grows as f^2.5. abg 30 Hz sits between. The Kalman filter at q = 10 (f_n ≈ 31 
 default r) answers an acceleration step twice as fast as abg 30 Hz and has no lag on
 planned moves, for 3.6× its acceleration noise (still ≈ 1e-4 N·m); q = 1 matches abg
 30 Hz in step speed and noise if the noise matters more. A one-level jitter at standstill
-moves â by ≈ 6e-3 (abg) / 2e-2 (kalman) m/s²: weight the acceleration error in the
-torque split accordingly (default ``eps_th`` = 5e-4 at weight 1 would drop the preload).
+moves â by ≈ 6e-3 (abg) / 2e-2 (kalman) m/s²: this is why the torque split measures
+position alone by default (an acceleration term at weight 1 would drop the preload).
+In the closed loop (README): ``difference`` is the default, the P-PI cascade's choice for
+its 0.9 ms lag; P-PI-PI runs on ``abg`` at 30 Hz fed with the commanded force.
 ``measurement_std_m`` defaults to the quantisation noise of the averaged encoders,
 (1.534 µm/2)/√12 = 0.221 µm.
 

@@ -52,7 +52,10 @@ class Pid:
     anti-windup sees the same saturation as the actuator.
     """
 
-    __slots__ = ("antiwindup", "d_term", "i_term", "p_term", "period_s", "prev_error", "saturated")
+    __slots__ = (
+        "antiwindup", "d_term", "i_term", "p_term", "period_s", "prev_error", "sat_sign",
+        "saturated",
+    )  # fmt: skip
 
     def __init__(self, period_s: float, antiwindup: str = "conditioned") -> None:
         if antiwindup not in ANTIWINDUP_MODES:
@@ -66,6 +69,7 @@ class Pid:
         self.d_term = 0.0
         self.prev_error = 0.0
         self.saturated = False
+        self.sat_sign = 0  # +1 saturated high, −1 low, 0 not saturated
 
     def reset(self, i_term: float = 0.0, error: float = 0.0) -> None:
         """Clear the state; ``i_term`` preloads the integrator (e.g. to hold a torque)."""
@@ -74,6 +78,7 @@ class Pid:
         self.d_term = 0.0
         self.prev_error = error
         self.saturated = False
+        self.sat_sign = 0
 
     def update(
         self,
@@ -110,6 +115,7 @@ class Pid:
         self.d_term = d
         self.prev_error = error
         self.saturated = saturated
+        self.sat_sign = (1 if total > limit else -1) if saturated else 0
         return p + i_new + d
 
     def transfer(self, jump: float) -> None:

@@ -58,7 +58,7 @@ class CartParams:
     linear_scale_resolution_m: float = 0.0
     noise_std_counts: float = 0.0
     seed: int = 0
-    substeps: int = 8
+    substeps: int = 16
     motor_viscous_nms_per_rad: float = 0.0
 
     def __post_init__(self) -> None:

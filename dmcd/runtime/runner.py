@@ -36,6 +36,7 @@ class Runner:
         period_s: float,
         telemetry: Telemetry,
         truth: Truth | None = None,
+        max_missed: int = 3,
     ) -> None:
         self.loop = loop
         self.drives = drives
@@ -44,12 +45,33 @@ class Runner:
         self.truth = truth
         self.pid = loop.inner_pid
         self.k = 0
+        self.max_missed = max_missed
+        self.missed_in_row = 0
+        self.missed_total = 0
+        self.last_torques = (0.0, 0.0)
+        self.fault: str | None = None
 
     def cycle(self, t_s: float) -> None:
-        """One control cycle at ``t_s``."""
+        """One control cycle at ``t_s``.
+
+        Without fresh feedback the core is not stepped on stale counts: the last torques
+        are repeated, and after ``max_missed`` misses in a row the torques go to zero and
+        ``fault`` says why (the supervisor of a later issue takes it from there).
+        """
         loop = self.loop
         fb = self.drives.sync(t_s)
-        tau_a, tau_b = loop.step(t_s, fb.counts_a, fb.counts_b, fb.scale_m)
+        if fb.ok and self.fault is None:
+            self.missed_in_row = 0
+            tau_a, tau_b = loop.step(t_s, fb.counts_a, fb.counts_b, fb.scale_m)
+        else:
+            self.missed_in_row += fb.ok is False
+            self.missed_total += fb.ok is False
+            tau_a, tau_b = self.last_torques
+            if self.missed_in_row >= self.max_missed and self.fault is None:
+                self.fault = f"feedback missing in {self.missed_in_row} cycles in a row"
+            if self.fault is not None:
+                tau_a = tau_b = 0.0
+        self.last_torques = (tau_a, tau_b)
         self.drives.command(tau_a, tau_b)
         truth = self.truth() if self.truth is not None else NO_TRUTH
         pid = self.pid

@@ -61,9 +61,9 @@ SCENARIOS: dict[str, Scenario] = {
         ("controller.schedule.enabled=true",),
     ),
     "ppipi": Scenario(
-        "P-PI-PI with the alpha-beta-gamma observer",
+        "P-PI-PI with the alpha-beta-gamma observer (30 Hz)",
         *FIG3,
-        ("controller.scheme=ppipi", "observer.kind=abg", "observer.bandwidth_hz=60"),
+        ("controller.scheme=ppipi", "observer.kind=abg"),
     ),
     "ffpid": Scenario("the feed-forward PID scheme", *FIG3, ("controller.scheme=ffpid",)),
     "linear-scale": Scenario(
@@ -73,11 +73,12 @@ SCENARIOS: dict[str, Scenario] = {
             "plant.linear_scale_resolution_m=1e-7",
             "drives.linear_scale_resolution_m=1e-7",
             "controller.position_source=scale",
+            "controller.cascade.pos_kp=40",  # the scale sees the cart: non-colocated, gentler
             "split.eps_bw=0",
         ),
     ),
     "windup-plain": Scenario(
-        "high I gain, third-order move beyond the torque limit, plain PI",
+        "I gain 8e4, third-order move beyond the torque limit, plain PI: diverges",
         *FIG3,
         (*WINDUP, "controller.cascade.vel.ki=8e4", "controller.antiwindup=off"),
     ),
@@ -86,14 +87,14 @@ SCENARIOS: dict[str, Scenario] = {
         *FIG3,
         (*WINDUP, "controller.cascade.vel.ki=8e4", "controller.antiwindup=conditioned"),
     ),
-    "windup-plain-high": Scenario(
-        "I gain 1.6e5: plain PI's oscillation grows without bound",
+    "windup-mild-plain": Scenario(
+        "I gain 5e4: plain PI overshoots and rings but settles",
         *FIG3,
-        (*WINDUP, "controller.cascade.vel.ki=1.6e5", "controller.antiwindup=off"),
+        (*WINDUP, "controller.cascade.vel.ki=5e4", "controller.antiwindup=off"),
     ),
-    "windup-conditioned-high": Scenario(
+    "windup-mild-conditioned": Scenario(
         "the same with conditioned anti-windup",
         *FIG3,
-        (*WINDUP, "controller.cascade.vel.ki=1.6e5", "controller.antiwindup=conditioned"),
+        (*WINDUP, "controller.cascade.vel.ki=5e4", "controller.antiwindup=conditioned"),
     ),
 }
