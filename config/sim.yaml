@@ -87,9 +87,23 @@ observer:
   measurement_std_m: 2.214110552043723e-07
   velocity_filter_hz: 200.0
 
-# what the controller believes of the mechanics and drives (the real cart's data)
+# the drives: bus virtual (simulated EPOS3 on a virtual CAN bus) | direct (no bus); CANopen
+# set-up (node ids, mode cst | current, heartbeats) and what the controller believes of the
+# mechanics (the real cart's data)
 drives:
-  backend: direct
+  bus: virtual
+  node_ids:
+  - 1
+  - 2
+  master_node_id: 127
+  mode: cst
+  torque_constant_nm_per_a: 0.025
+  master_heartbeat_ms: 100
+  drive_heartbeat_ms: 100
+  heartbeat_timeout_ms: 500
+  abort_connection: quick_stop
+  sdo_timeout_s: 0.5
+  enable_timeout_cycles: 100
   gear_ratio: 5.0
   pinion_radius_m: 0.01
   encoder_counts_per_turn: 8192

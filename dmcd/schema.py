@@ -13,6 +13,7 @@ from typing import Literal
 from dmcd.control.loop import ControllerConfig, Mechanics
 from dmcd.control.observer import Observer, ObserverConfig
 from dmcd.control.split import SplitConfig
+from dmcd.drives.units import Units
 from dmcd.errors import ConfigError
 from dmcd.plant import CartParams
 from dmcd.trajectory import PROFILES, Limits
@@ -45,9 +46,25 @@ class MoveConfig:
 
 @dataclass(frozen=True)
 class DrivesConfig:
-    """What the controller believes of the mechanics and the drives (the real cart's data)."""
+    """What the controller believes of the mechanics and the drives (the real cart's data).
 
-    backend: Literal["direct"] = "direct"
+    ``bus``: ``virtual`` (simulated EPOS3 drives on a python-can virtual bus, in process),
+    ``direct`` (the plant in memory, no bus). ``mode``: CiA 402 cyclic synchronous torque
+    (``cst``, 0x6071 in ‰ of the rated torque) or maxon's current mode (``current``,
+    0x2030 in mA through ``torque_constant_nm_per_a``).
+    """
+
+    bus: Literal["virtual", "direct"] = "virtual"
+    node_ids: tuple[int, int] = (1, 2)
+    master_node_id: int = 127
+    mode: Literal["cst", "current"] = "cst"
+    torque_constant_nm_per_a: float = 0.025
+    master_heartbeat_ms: int = 100
+    drive_heartbeat_ms: int = 100
+    heartbeat_timeout_ms: int = 500
+    abort_connection: Literal["quick_stop", "disable_voltage", "fault"] = "quick_stop"
+    sdo_timeout_s: float = 0.5
+    enable_timeout_cycles: int = 100
     gear_ratio: float = 5.0
     pinion_radius_m: float = 0.01
     encoder_counts_per_turn: int = 8192
@@ -61,6 +78,27 @@ class DrivesConfig:
         _positive("pinion_radius_m", self.pinion_radius_m, "m")
         _positive("torque_max_nm", self.torque_max_nm, "N·m")
         _positive("rated_torque_nm", self.rated_torque_nm, "N·m")
+        _positive("torque_constant_nm_per_a", self.torque_constant_nm_per_a, "N·m/A")
+        _positive("sdo_timeout_s", self.sdo_timeout_s, "s")
+        ids = (*self.node_ids, self.master_node_id)
+        if not all(isinstance(i, int) and 1 <= i <= 127 for i in ids) or len(set(ids)) != 3:
+            raise ConfigError(
+                f"node_ids {self.node_ids!r} and master_node_id {self.master_node_id!r} must be "
+                "three different CANopen node ids in 1..127"
+            )
+        for name in ("master_heartbeat_ms", "drive_heartbeat_ms", "heartbeat_timeout_ms"):
+            value = getattr(self, name)
+            if not 1 <= value <= 0xFFFF:
+                raise ConfigError(f"{name} must be in 1..65535 ms, got {value!r}")
+        if self.heartbeat_timeout_ms <= self.master_heartbeat_ms:
+            raise ConfigError(
+                f"heartbeat_timeout_ms ({self.heartbeat_timeout_ms}) must exceed "
+                f"master_heartbeat_ms ({self.master_heartbeat_ms}), or the drives time out"
+            )
+        if not 1 <= self.enable_timeout_cycles <= 100_000:
+            raise ConfigError(
+                f"enable_timeout_cycles must be in 1..100000, got {self.enable_timeout_cycles!r}"
+            )
         if not 1 <= self.encoder_counts_per_turn <= 1 << 30:
             raise ConfigError(
                 f"encoder_counts_per_turn must be in [1, 2^30], got {self.encoder_counts_per_turn}"
@@ -74,6 +112,18 @@ class DrivesConfig:
             raise ConfigError(
                 f"torque_delay_cycles must be 0 or 1, got {self.torque_delay_cycles!r}"
             )
+        if self.bus != "direct" and self.torque_delay_cycles != 1:
+            raise ConfigError(
+                "torque_delay_cycles must be 1 on a CAN bus (a synchronous RPDO acts at the "
+                f"next SYNC), got {self.torque_delay_cycles!r}; it applies to bus: direct"
+            )
+
+    def units(self) -> Units:
+        return Units(
+            metres_per_count=self.mechanics().metres_per_count,
+            rated_torque_nm=self.rated_torque_nm,
+            torque_constant_nm_per_a=self.torque_constant_nm_per_a,
+        )
 
     def mechanics(self) -> Mechanics:
         n, d = self.gear_ratio, self.pinion_radius_m
@@ -126,6 +176,11 @@ class Config:
             raise ConfigError(
                 "controller.position_source: scale needs drives.linear_scale_resolution_m > 0 "
                 "(the cart's linear scale)"
+            )
+        if self.controller.position_source == "scale" and drives.bus != "direct":
+            raise ConfigError(
+                "controller.position_source: scale needs drives.bus: direct (no object of the "
+                "drives carries a linear scale on the CAN bus yet)"
             )
         if self.split.enabled and self.split.eps_bw >= 2.0 * drives.torque_max_nm:
             raise ConfigError(

@@ -23,6 +23,7 @@ from dmcd.runtime.simulate import SimulationResult, simulate
 from dmcd.schema import Config
 
 PLOT_SUFFIXES = (".png", ".svg", ".pdf")
+CANLOG_SUFFIXES = (".asc", ".blf", ".log")
 
 
 def add_simulate_parser(commands: Any, number: Any, negative_matcher: Any) -> None:
@@ -66,6 +67,18 @@ def add_simulate_parser(commands: Any, number: Any, negative_matcher: Any) -> No
         "--duration", type=number, metavar="S",
         help="simulated time in s (default: the move + simulation.after_move_s)",
     )  # fmt: skip
+    p.add_argument(
+        "--bus",
+        choices=("virtual", "direct"),
+        help="virtual: simulated EPOS3 drives on a python-can virtual CAN bus (the default, "
+        "drives.bus); direct: the plant in memory, no bus",
+    )
+    p.add_argument(
+        "--canlog",
+        type=Path,
+        metavar="FILE",
+        help="record the CAN traffic with python-can's logger (.asc, .blf or .log)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object of figures")
     p.add_argument("--csv", type=Path, metavar="FILE", help="write one row per cycle")
     p.add_argument(
@@ -86,6 +99,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     from dmcd.cli import EXIT_OK, check_output
 
     check_output("--csv", args.csv)
+    check_output("--canlog", args.canlog, CANLOG_SUFFIXES)
     check_output("--plot", args.plot, PLOT_SUFFIXES)
     if args.plot is not None:
         plotting.require_matplotlib()
@@ -95,7 +109,8 @@ def run_simulate(args: argparse.Namespace) -> int:
         raise ConfigError("--move X1 is required (or a --scenario that gives the move)")
     x0 = args.x0 if args.x0 is not None else (scenario.x0_m if scenario else 0.05)
     preset = list(scenario.overrides) if scenario else []
-    config = load_config(args.config, preset + args.overrides)
+    bus = [f"drives.bus={args.bus}"] if args.bus else []
+    config = load_config(args.config, preset + args.overrides + bus)
     started = time.perf_counter()
     show = not args.quiet and sys.stderr.isatty()
 
@@ -104,7 +119,10 @@ def run_simulate(args: argparse.Namespace) -> int:
             print(f"\rsimulated {done * config.period_s:8.1f} s", end="", file=sys.stderr)
 
     try:
-        result = simulate(config, x1, x0, args.duration, progress if show else None)
+        result = simulate(
+            config, x1, x0, args.duration, progress if show else None,
+            str(args.canlog) if args.canlog is not None else None,
+        )  # fmt: skip
     except PlanningError as exc:
         raise ConfigError(str(exc)) from exc
     if show:
@@ -121,7 +139,7 @@ def run_simulate(args: argparse.Namespace) -> int:
         print(json.dumps(clean(result.metrics), allow_nan=False))
         return EXIT_OK
     print(summary(result, wall_s))
-    for path in (args.csv, args.plot):
+    for path in (args.csv, args.plot, args.canlog):
         if path is not None:
             print(f"wrote            {path}")
     return EXIT_OK
@@ -162,4 +180,13 @@ def summary(result: SimulationResult, wall_s: float) -> str:
         f"peak torque      {m['peak_torque']:.4f} N·m",
         f"cycles           {m['cycles']} ({m['simulated_s'] / wall_s:.1f}× real time)",
     ]
+    if m.get("bus") == "virtual":
+        anomalies = m.get("bus_anomalies") or {}
+        lines.append(
+            "bus              virtual CAN, two simulated EPOS3; "
+            + (", ".join(f"{k} {v}" for k, v in anomalies.items()) or "no anomalies")
+            + f", {m.get('missed_feedback', 0)} missed feedback"
+        )
+    else:
+        lines.append("bus              direct (the plant in memory)")
     return "\n".join(lines)

@@ -766,7 +766,9 @@ def test_observer_command_input_follows_the_torque_delay() -> None:
     with a synchronous RPDO (delay 1) than with torques that act at once (delay 0)."""
     sets = ["controller.scheme=ppipi", "observer.kind=abg"]
     for delay in (0, 1):
-        config = apply_overrides(Config(), [*sets, f"drives.torque_delay_cycles={delay}"])
+        config = apply_overrides(
+            Config(), [*sets, "drives.bus=direct", f"drives.torque_delay_cycles={delay}"]
+        )
 
         def a_hat(prev_n: float, last_n: float, config: Config = config) -> float:
             loop = build_loop(config)
@@ -904,7 +906,7 @@ def test_observer_reference_input_is_the_acceleration_that_acted() -> None:
     for delay, lag in ((1, 2), (0, 1)):
         cfg = apply_overrides(
             Config(), ["observer.kind=abg", "controller.observer_input=reference",
-                       f"drives.torque_delay_cycles={delay}"],
+                       "drives.bus=direct", f"drives.torque_delay_cycles={delay}"],
         )  # fmt: skip
         loop = build_loop(cfg)
         loop.track(Ramp(), 0.0)

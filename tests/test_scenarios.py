@@ -25,21 +25,34 @@ FINE = 64
 """Plant substeps of the finer check: 4× the default's resolution of the contacts."""
 
 
+Run = tuple[int, str]
+"""(plant substeps, 0 = the default; drives.bus)."""
+
+
 @cache
-def result(name: str, substeps: int = 0) -> SimulationResult:
-    base = apply_overrides(Config(), [f"plant.substeps={substeps}"]) if substeps else None
-    return SCENARIOS[name].run(base)
+def result(name: str, run: Run = (0, "virtual")) -> SimulationResult:
+    substeps, bus = run
+    sets = [f"plant.substeps={substeps}"] if substeps else []
+    if "drives.bus=direct" not in SCENARIOS[name].overrides:
+        sets.append(f"drives.bus={bus}")
+    return SCENARIOS[name].run(apply_overrides(Config(), sets))
 
 
-def metrics(name: str, substeps: int = 0) -> dict[str, Any]:
-    return result(name, substeps).metrics
+def metrics(name: str, run: Run = (0, "virtual")) -> dict[str, Any]:
+    return result(name, run).metrics
 
 
-RESOLUTIONS = pytest.mark.parametrize("sub", [0, FINE], ids=["default", f"{FINE}-substeps"])
+RESOLUTIONS = pytest.mark.parametrize(
+    "sub",
+    [(0, "virtual"), (FINE, "virtual"), (0, "direct"), (FINE, "direct")],
+    ids=["can", f"can-{FINE}-substeps", "direct", f"direct-{FINE}-substeps"],
+)
+"""Every claim over the CAN bus (the default) and the direct backend, at the default plant
+resolution and at 4× finer contacts."""
 
 
 @RESOLUTIONS
-def test_split_settles_within_3_um_and_stays(sub: int) -> None:
+def test_split_settles_within_3_um_and_stays(sub: Run) -> None:
     m = metrics("split", sub)
     assert m["settle_time"] is not None  # within simulation.settle_tolerance_m = 3 µm
     assert Config().simulation.settle_tolerance_m == pytest.approx(3 * UM)
@@ -49,7 +62,7 @@ def test_split_settles_within_3_um_and_stays(sub: int) -> None:
 
 
 @RESOLUTIONS
-def test_without_the_split_the_cart_ends_at_least_10x_further_off(sub: int) -> None:
+def test_without_the_split_the_cart_ends_at_least_10x_further_off(sub: Run) -> None:
     split, bare = metrics("split", sub), metrics("no-split", sub)
     assert bare["settle_time"] is None
     # the cart stays wherever static friction caught it inside the 0.2 mm gap
@@ -60,8 +73,9 @@ def test_without_the_split_the_cart_ends_at_least_10x_further_off(sub: int) -> N
 @pytest.mark.parametrize("x1", [0.0501, 0.055, 0.08, 0.15, 0.049, 0.0, -0.05])
 @pytest.mark.parametrize("substeps", [16, FINE])
 def test_split_accuracy_holds_for_other_moves_and_finer_physics(x1: float, substeps: int) -> None:
-    """Both directions, 0.1 mm to 0.1 m, and the plant at 4× the contact resolution."""
-    config = apply_overrides(Config(), [f"plant.substeps={substeps}"])
+    """Both directions, 0.1 mm to 0.1 m, and the plant at 4× the contact resolution
+    (direct backend: the CAN runs of the claims above cover the bus)."""
+    config = apply_overrides(Config(), [f"plant.substeps={substeps}", "drives.bus=direct"])
     m = simulate(config, x1, 0.05).metrics
     assert m["settle_time"] is not None, m
     assert abs(m["final_error"]) <= 3 * UM
@@ -69,7 +83,7 @@ def test_split_accuracy_holds_for_other_moves_and_finer_physics(x1: float, subst
 
 
 @RESOLUTIONS
-def test_with_a_high_i_gain_plain_pi_diverges_and_conditioned_settles(sub: int) -> None:
+def test_with_a_high_i_gain_plain_pi_diverges_and_conditioned_settles(sub: Run) -> None:
     """The seed's Figure 6 case: high I gain, a third-order move that asks more than the
     motors give. Plain PI winds up and its oscillation grows; conditioned settles."""
     plain, cond = metrics("windup-plain", sub), metrics("windup-conditioned", sub)
@@ -89,7 +103,7 @@ def test_with_a_high_i_gain_plain_pi_diverges_and_conditioned_settles(sub: int) 
 
 
 @RESOLUTIONS
-def test_with_a_milder_i_gain_conditioned_settles_faster_with_less_overshoot(sub: int) -> None:
+def test_with_a_milder_i_gain_conditioned_settles_faster_with_less_overshoot(sub: Run) -> None:
     """Where plain PI still settles: conditioned is faster and overshoots about half as much
     (1.6-1.7x faster here: the issue's 2x is met only where plain PI diverges, README)."""
     plain, cond = metrics("windup-mild-plain", sub), metrics("windup-mild-conditioned", sub)
@@ -99,19 +113,19 @@ def test_with_a_milder_i_gain_conditioned_settles_faster_with_less_overshoot(sub
 
 
 @RESOLUTIONS
-def test_split_needs_less_energy_than_a_constant_preload_at_equal_accuracy(sub: int) -> None:
+def test_split_needs_less_energy_than_a_constant_preload_at_equal_accuracy(sub: Run) -> None:
     split, constant = metrics("split", sub), metrics("constant-preload", sub)
     assert split["duration"] == constant["duration"]
     assert split["simulated_s"] == pytest.approx(split["duration"] + 1.0, abs=2e-3)
     assert split["energy"] < 0.5 * constant["energy"]
-    for m in (split, constant):
+    for m in (split, constant):  # equal accuracy: both hold the 3 µm tolerance at the end
         assert m["settle_time"] is not None
-        assert m["rms_error_standstill"] <= 2 * UM
+        assert m["max_error_standstill"] <= 3 * UM
 
 
 @RESOLUTIONS
 def test_split_against_the_trajectory_keeps_the_motors_opposed_and_spends_as_much(
-    sub: int,
+    sub: Run,
 ) -> None:
     """SPEC §2: measured against the moving reference, the split is a permanent preload."""
     against_traj = metrics("split-vs-trajectory", sub)
@@ -120,7 +134,7 @@ def test_split_against_the_trajectory_keeps_the_motors_opposed_and_spends_as_muc
 
 
 @RESOLUTIONS
-def test_ppipi_with_the_observer_positions_and_tracks_like_ppi(sub: int) -> None:
+def test_ppipi_with_the_observer_positions_and_tracks_like_ppi(sub: Run) -> None:
     ppi, ppipi = metrics("split", sub), metrics("ppipi", sub)
     assert ppipi["settle_time"] is not None
     assert abs(ppipi["final_error"]) <= 3 * UM
@@ -130,14 +144,14 @@ def test_ppipi_with_the_observer_positions_and_tracks_like_ppi(sub: int) -> None
 
 
 @RESOLUTIONS
-def test_ffpid_holds_the_target_to_micrometres(sub: int) -> None:
+def test_ffpid_holds_the_target_to_micrometres(sub: Run) -> None:
     m = metrics("ffpid", sub)
     assert m["settle_time"] is not None
     assert abs(m["final_error"]) <= 3 * UM and m["rms_error_standstill"] <= 2 * UM
 
 
 @RESOLUTIONS
-def test_the_seed_schedule_ends_further_off_than_none(sub: int) -> None:
+def test_the_seed_schedule_ends_further_off_than_none(sub: Run) -> None:
     """Why the schedule is off by default: ×1/100 starves the integrator (README)."""
     scheduled, plain = metrics("schedule", sub), metrics("split", sub)
     assert metrics("schedule", sub)["zone_switches"] >= 1
@@ -145,16 +159,20 @@ def test_the_seed_schedule_ends_further_off_than_none(sub: int) -> None:
 
 
 @RESOLUTIONS
-def test_a_linear_scale_sees_the_cart_through_the_backlash_without_a_preload(sub: int) -> None:
+def test_a_linear_scale_sees_the_cart_through_the_backlash_without_a_preload(sub: Run) -> None:
     m = metrics("linear-scale", sub)
     assert m["settle_time"] is not None
     assert abs(m["final_error"]) <= 1 * UM
     assert m["rms_error_standstill"] <= 1 * UM
 
 
-def test_position_source_scale_needs_a_scale() -> None:
+def test_position_source_scale_needs_a_scale_and_the_direct_backend() -> None:
     with pytest.raises(ConfigError, match=r"drives\.linear_scale_resolution_m"):
-        apply_overrides(Config(), ["controller.position_source=scale"])
+        apply_overrides(Config(), ["controller.position_source=scale", "drives.bus=direct"])
+    with pytest.raises(ConfigError, match=r"drives\.bus: direct"):
+        apply_overrides(
+            Config(), ["controller.position_source=scale", "drives.linear_scale_resolution_m=1e-7"]
+        )
 
 
 def test_config_sim_yaml_spells_out_the_defaults() -> None:

@@ -70,6 +70,7 @@ SCENARIOS: dict[str, Scenario] = {
         "a 0.1 µm linear scale on the cart as the position, no preload",
         *FIG3,
         (
+            "drives.bus=direct",  # the scale is not on the CAN bus (yet)
             "plant.linear_scale_resolution_m=1e-7",
             "drives.linear_scale_resolution_m=1e-7",
             "controller.position_source=scale",

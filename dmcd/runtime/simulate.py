@@ -12,8 +12,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from dmcd.control.loop import ControlLoop
-from dmcd.drives.direct import DirectDrives
 from dmcd.errors import ConfigError
+from dmcd.runtime.backends import open_backend
 from dmcd.runtime.runner import COLUMNS, Runner
 from dmcd.runtime.telemetry import Telemetry
 from dmcd.schema import Config
@@ -51,8 +51,13 @@ def simulate(
     x0_m: float = 0.05,
     duration_s: float | None = None,
     progress: Callable[[int], None] | None = None,
+    canlog: str | None = None,
 ) -> SimulationResult:
-    """Hold ``x0_m``, move to ``x1_m`` from t = 0, run ``duration_s`` (default: move + after)."""
+    """Hold ``x0_m``, move to ``x1_m`` from t = 0, run ``duration_s`` (default: move + after).
+
+    The drives are those of ``drives.bus``: simulated EPOS3 drives on a virtual CAN bus
+    (set up over SDO and enabled first; ``canlog`` records the bus) or the plant in memory.
+    """
     for name, value in (("--move", x1_m), ("--from", x0_m)):
         if not math.isfinite(value):
             raise ConfigError(f"{name} must be a finite position in m, got {value!r}")
@@ -67,21 +72,31 @@ def simulate(
         raise ConfigError(
             f"--duration gives {cycles} cycles at period_s={period}; at most {MAX_CYCLES}"
         )
-    drives = DirectDrives(config.plant, x0_m, period, config.drives.torque_delay_cycles)
+    if canlog is not None and config.drives.bus == "direct":
+        raise ConfigError("--canlog needs a CAN bus: drives.bus is direct")
+    backend = open_backend(config, x0_m, canlog)
     loop = build_loop(config)
     loop.follow(traj, 0.0, traj.duration, x1_m)
-    cart = drives.cart
+    cart = backend.cart
 
     def truth() -> tuple[float, float, float, float]:
         g_a, g_b = cart.gaps_m()
         return (cart.x_m, cart.v_m_s, g_a, g_b)
 
     telemetry = Telemetry(COLUMNS, cycles)
-    runner = Runner(loop, drives, period, telemetry, truth)
-    runner.run_lockstep(cycles, progress)
-    drives.close()
+    runner = Runner(loop, backend.drives, period, telemetry, truth)
+    try:
+        runner.run_lockstep(cycles, progress)
+    finally:
+        backend.close()
     rows = telemetry.snapshot()
     metrics = summarise(rows, traj, x0_m, x1_m, config, loop)
+    metrics["bus"] = config.drives.bus
+    metrics["missed_feedback"] = runner.missed_total
+    metrics["fault"] = runner.fault
+    if backend.bus is not None:
+        backend.bus.report_anomalies()
+        metrics["bus_anomalies"] = dict(backend.bus.anomalies)
     return SimulationResult(traj, x0_m, x1_m, COLUMNS, rows, metrics)
 
 

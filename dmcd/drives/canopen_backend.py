@@ -1,0 +1,250 @@
+"""The CANopen backend of the drive interface: SYNC out, two TPDOs in, two RPDOs out.
+
+One cycle (``sync`` then ``command``) puts exactly one SYNC, one RPDO per drive and the
+master's heartbeat at its period on the bus, and takes one TPDO per drive (plus the
+drives' heartbeats and any EMCY). Frames are packed and unpacked with precompiled
+``struct`` codecs into preallocated messages; no canopen object is touched in the cycle.
+CiA 402 enabling happens here too: each cycle's controlword is the next step from the
+decoded statusword towards the wanted state (``dmcd.drives.cia402``).
+
+In lockstep, ``pump`` (the simulated drives' frame processing) runs right after the SYNC
+in the same thread, so a run is bit-for-bit repeatable; on a real bus ``rx_timeout_s``
+bounds the wait for the TPDOs.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+import structlog
+
+from dmcd.drives import cia402
+from dmcd.drives.epos3 import (
+    COB_EMCY,
+    COB_HEARTBEAT,
+    COB_RPDO1,
+    COB_SYNC,
+    COB_TPDO1,
+    EMCY,
+    RPDO1,
+    TPDO1,
+)
+from dmcd.drives.interface import Feedback
+from dmcd.drives.units import Units
+
+log = structlog.get_logger("dmcd.drives")
+
+HOLD_WORD = {
+    cia402.State.OPERATION_ENABLED: cia402.CW_ENABLE_OPERATION,
+    cia402.State.SWITCHED_ON: cia402.CW_SWITCH_ON,
+    cia402.State.READY_TO_SWITCH_ON: cia402.CW_SHUTDOWN,
+    cia402.State.SWITCH_ON_DISABLED: cia402.CW_DISABLE_VOLTAGE,
+    cia402.State.QUICK_STOP_ACTIVE: cia402.CW_QUICK_STOP,
+}
+"""The controlword that keeps a drive in a state it has reached."""
+
+
+@dataclass
+class DriveStatus:
+    """What the master knows of one drive, updated from its frames."""
+
+    node_id: int
+    statusword: int = 0
+    state: cia402.State = cia402.State.UNKNOWN
+    counts: int = 0
+    actual: int = 0  # torque ‰ or current mA, as mapped
+    controlword: int = 0
+    target: cia402.State = cia402.State.SWITCH_ON_DISABLED
+    nmt_state: int = -1  # last heartbeat byte (0x05 operational, 0x7F pre-op, 0 boot-up)
+    emcy: list[tuple[float, int, int]] = field(default_factory=list)  # (t, code, register)
+    tpdo_seen: bool = False
+
+
+class CanopenDrives:
+    """Two EPOS3 drives on one CAN bus, configured already (``dmcd.drives.epos3``)."""
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        node_ids: tuple[int, int],
+        units: Units,
+        mode: str,
+        period_s: float,
+        master_node_id: int,
+        master_heartbeat_s: float,
+        pump: Callable[[], object] | None = None,
+        listener: can.Listener | None = None,
+        rx_timeout_s: float = 0.0,
+    ) -> None:
+        self.bus = bus
+        self.units = units
+        self.current_mode = mode == "current"
+        self.period_s = period_s
+        self.pump = pump
+        self.listener = listener
+        self.rx_timeout_s = rx_timeout_s
+        self.drives = (DriveStatus(node_ids[0]), DriveStatus(node_ids[1]))
+        self.tpdo_of = {COB_TPDO1 + n: i for i, n in enumerate(node_ids)}
+        self.emcy_of = {COB_EMCY + n: i for i, n in enumerate(node_ids)}
+        self.heartbeat_of = {COB_HEARTBEAT + n: i for i, n in enumerate(node_ids)}
+        self.sync_msg = can.Message(arbitration_id=COB_SYNC, data=b"", is_extended_id=False)
+        self.rpdo_msgs = tuple(
+            can.Message(arbitration_id=COB_RPDO1 + n, data=bytearray(RPDO1.size),
+                        is_extended_id=False)
+            for n in node_ids
+        )  # fmt: skip
+        self.heartbeat_msg = can.Message(
+            arbitration_id=COB_HEARTBEAT + master_node_id, data=b"\x05", is_extended_id=False
+        )
+        self.heartbeat_every = max(1, round(master_heartbeat_s / period_s))
+        self.cycle = 0
+        self.t_s = 0.0
+        self.log_offset_s = 0.0  # added to the cycle's time in frame timestamps
+        self.anomalies: Counter[str] = Counter()
+        self._reported: Counter[str] = Counter()
+        self.frames_in = 0
+        self.frames_out = 0
+
+    # -- commands from the shell (between cycles) -------------------------------------------
+
+    def enable(self) -> None:
+        for d in self.drives:
+            d.target = cia402.State.OPERATION_ENABLED
+
+    def disable(self) -> None:
+        for d in self.drives:
+            d.target = cia402.State.SWITCH_ON_DISABLED
+
+    @property
+    def enabled(self) -> bool:
+        return all(d.state == cia402.State.OPERATION_ENABLED for d in self.drives)
+
+    # -- the cycle --------------------------------------------------------------------------
+
+    def _send(self, msg: can.Message) -> None:
+        msg.timestamp = self.t_s
+        self.bus.send(msg)
+        self.frames_out += 1
+        if self.listener is not None:
+            self.listener.on_message_received(
+                can.Message(timestamp=self.t_s, arbitration_id=msg.arbitration_id,
+                            data=bytes(msg.data), is_extended_id=False, is_rx=False,
+                            check=False)
+            )  # fmt: skip
+
+    def sync(self, t_s: float) -> Feedback:
+        """Send SYNC (and the master heartbeat when due); collect both TPDOs."""
+        self.t_s = t_s + self.log_offset_s
+        self._send(self.sync_msg)
+        if self.cycle % self.heartbeat_every == 0:
+            self._send(self.heartbeat_msg)
+        self.cycle += 1
+        if self.pump is not None:
+            self.pump()
+        a, b = self.drives
+        a.tpdo_seen = b.tpdo_seen = False
+        recv = self.bus.recv
+        if self.rx_timeout_s > 0.0:  # a real bus: wait for both TPDOs, up to the deadline
+            deadline = time.monotonic() + self.rx_timeout_s
+            while not (a.tpdo_seen and b.tpdo_seen):
+                remaining = deadline - time.monotonic()
+                msg = recv(remaining) if remaining > 0.0 else None
+                if msg is None:
+                    break
+                self._receive(msg)
+        while (msg := recv(0.0)) is not None:  # whatever else is already there
+            self._receive(msg)
+        ok = a.tpdo_seen and b.tpdo_seen
+        return Feedback(t_s, a.counts, b.counts, ok)
+
+    def _receive(self, msg: can.Message) -> None:
+        self.frames_in += 1
+        if self.listener is not None:
+            msg.timestamp = self.t_s
+            self.listener.on_message_received(msg)
+        cob = msg.arbitration_id
+        if msg.is_error_frame:
+            self.anomalies["error_frame"] += 1
+            return
+        i = self.tpdo_of.get(cob)
+        if i is not None:
+            if msg.dlc != TPDO1.size:
+                self.anomalies["tpdo_length"] += 1
+                return
+            status, counts, actual = TPDO1.unpack_from(msg.data)
+            state = cia402.decode(status)
+            if state == cia402.State.UNKNOWN:
+                self.anomalies["impossible_statusword"] += 1
+                return
+            d = self.drives[i]
+            d.statusword, d.state, d.counts, d.actual = status, state, counts, actual
+            d.tpdo_seen = True
+            return
+        i = self.heartbeat_of.get(cob)
+        if i is not None:
+            if msg.dlc != 1:
+                self.anomalies["heartbeat_length"] += 1
+                return
+            self.drives[i].nmt_state = msg.data[0]
+            return
+        i = self.emcy_of.get(cob)
+        if i is not None:
+            if msg.dlc != EMCY.size:
+                self.anomalies["emcy_length"] += 1
+                return
+            code, register, _ = EMCY.unpack_from(msg.data)
+            self.drives[i].emcy.append((self.t_s, code, register))
+            self.anomalies["emcy"] += 1
+            return
+        self.anomalies["unexpected_cob_id"] += 1
+
+    def command(self, tau_a_nm: float, tau_b_nm: float) -> None:
+        """Send both RPDOs: the CiA 402 step towards each target, and the torque."""
+        units = self.units
+        for d, msg, tau in zip(self.drives, self.rpdo_msgs, (tau_a_nm, tau_b_nm), strict=True):
+            state = d.state
+            if state == d.target:
+                cw = HOLD_WORD.get(state, cia402.CW_DISABLE_VOLTAGE)
+            elif state == cia402.State.UNKNOWN:
+                cw = cia402.CW_DISABLE_VOLTAGE
+            else:
+                cw = cia402.next_controlword(state, d.target, d.controlword)
+            d.controlword = cw
+            value = 0
+            if state == cia402.State.OPERATION_ENABLED and tau == tau:
+                value = (
+                    units.torque_to_ma(tau) if self.current_mode else units.torque_to_permille(tau)
+                )
+            RPDO1.pack_into(msg.data, 0, cw, value)
+            self._send(msg)
+
+    def close(self) -> None:
+        """Torque off and disable voltage on both drives (one last RPDO each)."""
+        self.disable()
+        for d, msg in zip(self.drives, self.rpdo_msgs, strict=True):
+            d.controlword = cia402.CW_DISABLE_VOLTAGE
+            RPDO1.pack_into(msg.data, 0, cia402.CW_DISABLE_VOLTAGE, 0)
+            self._send(msg)
+
+    # -- between cycles ---------------------------------------------------------------------
+
+    def report_anomalies(self) -> dict[str, int]:
+        """Log the counters that grew since the last report (never from inside a cycle)."""
+        grown = {
+            k: v - self._reported[k] for k, v in self.anomalies.items() if v > self._reported[k]
+        }
+        if grown:
+            log.warning("bus anomalies", cycle=self.cycle, new=grown, total=dict(self.anomalies))
+            self._reported = Counter(self.anomalies)
+        return grown
+
+    def drive_torque_nm(self, i: int) -> float:
+        """The torque drive ``i`` reports (its TPDO's torque or current actual)."""
+        d = self.drives[i]
+        if self.current_mode:
+            return self.units.ma_to_torque(d.actual)
+        return self.units.permille_to_torque(d.actual)

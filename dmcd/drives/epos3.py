@@ -1,0 +1,182 @@
+"""The master's side of one EPOS3: set-up over SDO before the cycle, PDO codecs in it.
+
+Set-up (``configure``) runs once, each step with a timeout and an error that names the
+node and the step: NMT pre-operational → identity → every PDO disabled → TPDO1
+(statusword, position actual, torque or current actual) on every SYNC → RPDO1
+(controlword, target torque or current) synchronous → heartbeat consumer watching the
+master and the abort-connection option → mode (CST 10 or maxon current −3) → torque
+limits → read-back → NMT operational. CiA 402 enabling then happens in the cycle,
+through the RPDO's controlword (``dmcd.drives.canopen_backend``).
+
+In the cycle only the precompiled ``struct`` codecs below touch the frames.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import canopen
+
+from dmcd.errors import DmcdError
+
+DEVICE_TYPE_CIA402 = 0x00020192
+VENDOR_MAXON = 0x000000FB
+MODE_CST = 10
+MODE_CURRENT = -3
+
+COB_SYNC = 0x080
+COB_EMCY = 0x080  # + node
+COB_TPDO1 = 0x180  # + node
+COB_RPDO1 = 0x200  # + node
+COB_HEARTBEAT = 0x700  # + node
+PDO_DISABLED = 0x80000000
+
+TPDO1 = struct.Struct("<Hih")
+"""statusword u16, position actual i32 (counts), torque actual ‰ or current actual mA i16."""
+RPDO1 = struct.Struct("<Hh")
+"""controlword u16, target torque ‰ (0x6071) or current mode setting value mA (0x2030)."""
+EMCY = struct.Struct("<HB5s")
+"""error code u16, error register u8, five vendor bytes."""
+
+TPDO1_MAP = {
+    "cst": (0x60410010, 0x60640020, 0x60770010),
+    "current": (0x60410010, 0x60640020, 0x60780010),
+}
+RPDO1_MAP = {"cst": (0x60400010, 0x60710010), "current": (0x60400010, 0x20300010)}
+ABORT_OPTION = {"fault": 1, "disable_voltage": 2, "quick_stop": 3}
+
+
+class DriveSetupError(DmcdError):
+    """A drive could not be configured; the message names the node and the step."""
+
+
+@dataclass(frozen=True)
+class Epos3Setup:
+    """What one drive is set up with (from the ``drives`` configuration section)."""
+
+    node_id: int
+    mode: Literal["cst", "current"]
+    master_node_id: int
+    heartbeat_timeout_ms: int
+    drive_heartbeat_ms: int
+    abort_connection: Literal["fault", "disable_voltage", "quick_stop"]
+    rated_torque_mnm: int
+    max_torque_permille: int
+    torque_constant_unm_per_a: int
+    sdo_timeout_s: float
+
+
+def _u32(value: int) -> bytes:
+    return struct.pack("<I", value)
+
+
+class _Sdo:
+    """SDO access that turns every failure into a DriveSetupError naming node and step."""
+
+    def __init__(self, node: canopen.RemoteNode) -> None:
+        self.node = node
+        self.step = ""
+
+    def _fail(self, what: str, exc: BaseException) -> DriveSetupError:
+        return DriveSetupError(
+            f"node {self.node.id}: {self.step}: {what}: {exc.__class__.__name__}: {exc}"
+        )
+
+    def read(self, index: int, sub: int, fmt: str) -> Any:
+        try:
+            data = self.node.sdo.upload(index, sub)
+            return struct.unpack_from(fmt, data)[0]
+        except (canopen.SdoAbortedError, canopen.SdoCommunicationError, struct.error) as exc:
+            raise self._fail(f"reading 0x{index:04X}:{sub}", exc) from exc
+
+    def write(self, index: int, sub: int, fmt: str, value: int) -> None:
+        try:
+            self.node.sdo.download(index, sub, struct.pack(fmt, value))
+        except (canopen.SdoAbortedError, canopen.SdoCommunicationError, struct.error) as exc:
+            raise self._fail(f"writing 0x{index:04X}:{sub} = {value}", exc) from exc
+
+
+def _map_pdo(sdo: _Sdo, comm: int, mapping: int, cob_id: int, entries: tuple[int, ...]) -> None:
+    """Invalidate → sub0 = 0 → entries → sub0 = n → synchronous on every SYNC → valid."""
+    sdo.write(comm, 1, "<I", cob_id | PDO_DISABLED)
+    sdo.write(mapping, 0, "<B", 0)
+    for i, entry in enumerate(entries, start=1):
+        sdo.write(mapping, i, "<I", entry)
+    sdo.write(mapping, 0, "<B", len(entries))
+    sdo.write(comm, 2, "<B", 1)
+    sdo.write(comm, 1, "<I", cob_id)
+
+
+def configure(
+    network: canopen.Network,
+    od: canopen.ObjectDictionary,
+    setup: Epos3Setup,
+    progress: Callable[[str], None] | None = None,
+) -> canopen.RemoteNode:
+    """Configure one drive over SDO (blocking; before the cycle). Returns its RemoteNode."""
+    node = canopen.RemoteNode(setup.node_id, od)
+    network.add_node(node)
+    node.sdo.RESPONSE_TIMEOUT = setup.sdo_timeout_s
+    sdo = _Sdo(node)
+    nid = setup.node_id
+
+    def step(name: str) -> None:
+        sdo.step = name
+        if progress is not None:
+            progress(f"node {nid}: {name}")
+
+    step("NMT pre-operational")
+    node.nmt.state = "PRE-OPERATIONAL"
+    step("identity check")
+    vendor = sdo.read(0x1018, 1, "<I")
+    if vendor != VENDOR_MAXON:
+        raise DriveSetupError(
+            f"node {nid}: identity check: vendor id 0x{vendor:08X}, expected 0x{VENDOR_MAXON:08X}"
+        )
+    device = sdo.read(0x1000, 0, "<I")
+    if device & 0xFFFF != DEVICE_TYPE_CIA402 & 0xFFFF:
+        raise DriveSetupError(
+            f"node {nid}: identity check: device type 0x{device:08X} is not a CiA 402 drive"
+        )
+    step("disable every PDO")
+    for comm in (0x1400, 0x1401, 0x1402, 0x1403, 0x1800, 0x1801, 0x1802, 0x1803):
+        cob = sdo.read(comm, 1, "<I")
+        sdo.write(comm, 1, "<I", cob | PDO_DISABLED)
+    step("TPDO1: statusword, position actual, torque/current actual on every SYNC")
+    _map_pdo(sdo, 0x1800, 0x1A00, COB_TPDO1 + nid, TPDO1_MAP[setup.mode])
+    step("RPDO1: controlword, target torque/current, synchronous")
+    _map_pdo(sdo, 0x1400, 0x1600, COB_RPDO1 + nid, RPDO1_MAP[setup.mode])
+    step("heartbeat consumer and abort-connection option")
+    consumer = (setup.master_node_id << 16) | setup.heartbeat_timeout_ms
+    sdo.write(0x1016, 1, "<I", consumer)
+    sdo.write(0x6007, 0, "<h", ABORT_OPTION[setup.abort_connection])
+    sdo.write(0x1017, 0, "<H", setup.drive_heartbeat_ms)
+    step("mode of operation")
+    mode = MODE_CST if setup.mode == "cst" else MODE_CURRENT
+    sdo.write(0x6060, 0, "<b", mode)
+    step("torque limits")
+    sdo.write(0x6076, 0, "<I", setup.rated_torque_mnm)
+    sdo.write(0x6072, 0, "<H", setup.max_torque_permille)
+    if setup.mode == "current":
+        sdo.write(0x6410, 6, "<I", setup.torque_constant_unm_per_a)
+    step("read-back")
+    checks = (
+        (0x6061, 0, "<b", mode, "mode of operation display"),
+        (0x1016, 1, "<I", consumer, "heartbeat consumer"),
+        (0x6007, 0, "<h", ABORT_OPTION[setup.abort_connection], "abort connection option"),
+        (0x6072, 0, "<H", setup.max_torque_permille, "max torque"),
+        (0x1A00, 0, "<B", len(TPDO1_MAP[setup.mode]), "TPDO1 mapping"),
+        (0x1600, 0, "<B", len(RPDO1_MAP[setup.mode]), "RPDO1 mapping"),
+    )
+    for index, sub, fmt, want, what in checks:
+        got = sdo.read(index, sub, fmt)
+        if got != want:
+            raise DriveSetupError(
+                f"node {nid}: read-back: {what} 0x{index:04X}:{sub} is {got}, wrote {want}"
+            )
+    step("NMT operational")
+    node.nmt.state = "OPERATIONAL"
+    return node

@@ -1,0 +1,147 @@
+"""Opening the drive backend a configuration names: the plant in memory, or a CAN bus.
+
+``virtual``: a python-can virtual bus (a fresh channel per run) with two simulated EPOS3
+drives on the same plant, set up over SDO by the master exactly as real drives would be,
+then run in lockstep: the drives process their frames right after each SYNC, in the
+caller's thread, so a run is bit-for-bit repeatable.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Callable
+from contextlib import ExitStack
+from dataclasses import dataclass
+from typing import Any
+
+import can
+import canopen
+
+from dmcd.drives import cia402
+from dmcd.drives.canopen_backend import CanopenDrives
+from dmcd.drives.direct import DirectDrives
+from dmcd.drives.eds import load_od
+from dmcd.drives.epos3 import DriveSetupError, Epos3Setup, configure
+from dmcd.drives.interface import DrivePair
+from dmcd.plant import Cart
+from dmcd.schema import Config
+from dmcd.sim import SimDriveConfig, SimulatedCart
+
+
+@dataclass
+class Backend:
+    """An open backend: the drives, the simulated plant (the truth), and how to close."""
+
+    drives: DrivePair
+    cart: Cart
+    closer: ExitStack
+    bus: CanopenDrives | None = None
+
+    def close(self) -> None:
+        self.drives.close()
+        self.closer.close()
+
+
+def setups(config: Config) -> list[Epos3Setup]:
+    d = config.drives
+    units = d.units()
+    return [
+        Epos3Setup(
+            node_id=node_id,
+            mode=d.mode,
+            master_node_id=d.master_node_id,
+            heartbeat_timeout_ms=d.heartbeat_timeout_ms,
+            drive_heartbeat_ms=d.drive_heartbeat_ms,
+            abort_connection=d.abort_connection,
+            rated_torque_mnm=units.rated_torque_mnm,
+            max_torque_permille=units.max_torque_permille(d.torque_max_nm),
+            torque_constant_unm_per_a=units.torque_constant_unm_per_a,
+            sdo_timeout_s=d.sdo_timeout_s,
+        )
+        for node_id in d.node_ids
+    ]
+
+
+def open_backend(
+    config: Config,
+    x0_m: float,
+    canlog: str | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> Backend:
+    """The configured backend, set up and enabled, holding zero torque."""
+    d = config.drives
+    period = config.period_s
+    stack = ExitStack()
+    if d.bus == "direct":
+        direct = DirectDrives(config.plant, x0_m, period, d.torque_delay_cycles)
+        return Backend(direct, direct.cart, stack)
+    try:
+        channel = f"dmcd-sim-{uuid.uuid4().hex}"
+        master_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+        stack.callback(master_bus.shutdown)
+        sim_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+        stack.callback(sim_bus.shutdown)
+        sim = SimulatedCart(
+            sim_bus, config.plant, x0_m, period, tuple(d.node_ids),  # type: ignore[arg-type]
+            SimDriveConfig(rated_torque_nm=d.rated_torque_nm,
+                           torque_constant_nm_per_a=d.torque_constant_nm_per_a),
+        )  # fmt: skip
+        stack.callback(sim.close)
+        logger: Any = None
+        if canlog is not None:
+            logger = can.Logger(canlog)
+            stack.callback(logger.stop)
+        configure_over_sdo(master_bus, sim, config, logger, progress)
+        drives = CanopenDrives(
+            master_bus, tuple(d.node_ids), d.units(), d.mode, period,  # type: ignore[arg-type]
+            d.master_node_id, d.master_heartbeat_ms / 1000.0, pump=sim.pump, listener=logger,
+        )  # fmt: skip
+        enable(drives, d.enable_timeout_cycles, period)
+        return Backend(drives, sim.cart, stack, drives)
+    except BaseException:
+        stack.close()
+        raise
+
+
+def configure_over_sdo(
+    bus: can.BusABC,
+    sim: SimulatedCart,
+    config: Config,
+    logger: Any,
+    progress: Callable[[str], None] | None,
+) -> None:
+    """SDO set-up of both drives, with canopen's blocking client: the simulated drives
+    answer from their own thread meanwhile, and both threads are stopped afterwards."""
+    network = canopen.Network(bus)
+
+    class Tap(can.Listener):
+        """Passes set-up frames to the log; the Notifier's stop() must not close it."""
+
+        def on_message_received(self, msg: can.Message) -> None:
+            logger.on_message_received(msg)
+
+    listeners = [*network.listeners, *([Tap()] if logger is not None else [])]
+    notifier = can.Notifier(bus, listeners, 0.05)
+    sim.start_thread()
+    try:
+        for setup in setups(config):
+            configure(network, load_od(setup.node_id), setup, progress)
+    finally:
+        sim.stop_thread()
+        notifier.stop()
+
+
+def enable(drives: CanopenDrives, max_cycles: int, period_s: float) -> None:
+    """Walk both drives to Operation enabled through the RPDO controlword, zero torque."""
+    drives.enable()
+    for k in range(max_cycles):
+        drives.sync(k * period_s)
+        drives.command(0.0, 0.0)
+        if drives.enabled:
+            # the run's t = 0 comes next: logged times go on from here
+            drives.log_offset_s = (k + 1) * period_s
+            return
+    states = ", ".join(f"node {s.node_id}: {cia402.State(s.state).name}" for s in drives.drives)
+    raise DriveSetupError(
+        f"CiA 402 enable: not Operation enabled after {max_cycles} cycles ({states})"
+    )

@@ -1,0 +1,82 @@
+"""The simulation's clock and its canopen Network: every frame sent is stamped in sim time.
+
+The SYNC is the clock of a lockstep run: the first SYNC is t = 0, each later one advances
+simulated time by one period. Frames the simulated drives send (their own and those of
+canopen's SDO server) carry that time in ``msg.timestamp``, so that a log of a lockstep
+run reads in simulated time (a virtual bus keeps it with ``preserve_timestamps=True``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import can
+import canopen
+
+from dmcd.errors import ConfigError
+
+
+class SimClock:
+    """Simulated time in whole nanoseconds (no drift): ``ticks`` periods since the start.
+
+    ``syncs`` counts every SYNC the simulation handled (the first one does not advance
+    time, so ``ticks == syncs - 1`` after it).
+    """
+
+    __slots__ = ("period_ns", "period_s", "syncs", "ticks", "time_ns", "time_s")
+
+    def __init__(self, period_s: float) -> None:
+        if isinstance(period_s, bool) or not isinstance(period_s, (int, float)):
+            raise ConfigError(f"period_s must be a number of seconds, got {period_s!r}")
+        period_ns = round(float(period_s) * 1e9)
+        if not 0.0 < period_s <= 1.0 or abs(period_ns * 1e-9 - period_s) > 1e-15:
+            raise ConfigError(
+                f"period_s must be a whole number of ns in (0, 1] s, got {period_s!r}"
+            )
+        self.period_s = float(period_s)
+        self.period_ns = period_ns
+        self.ticks = 0
+        self.syncs = 0
+        self.time_ns = 0
+        self.time_s = 0.0
+
+    def advance(self) -> None:
+        """One period passes (times are products, not sums, so they never drift)."""
+        self.ticks += 1
+        self.time_ns = self.ticks * self.period_ns
+        self.time_s = self.ticks * self.period_s
+
+
+class SimNetwork(canopen.Network):
+    """A canopen Network that is never ``connect()``-ed: no Notifier thread of canopen's.
+
+    Whoever owns it feeds received frames to ``notify``; ``send_message`` (used by
+    canopen's SDO server) stamps the frame with simulated time.
+    """
+
+    def __init__(self, bus: can.BusABC, clock: SimClock) -> None:
+        super().__init__(bus)
+        self._bus = bus
+        self.clock = clock
+        self.frames_sent = 0
+        # canopen's LSS master listens for LSS responses; a slave simulation has no use
+        # for it, and a frame on that COB-ID should count as unknown.
+        self.unsubscribe(self.lss.LSS_RX_COBID)
+
+    def send_message(self, can_id: int, data: Any, remote: bool = False) -> None:
+        """Send one 11-bit frame stamped with simulated time (the SDO server's path)."""
+        self.send_stamped(can_id, bytes(data), remote)
+
+    def send_stamped(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        """Send one 11-bit frame stamped with simulated time."""
+        self.frames_sent += 1
+        self._bus.send(
+            can.Message(
+                timestamp=self.clock.time_s,
+                arbitration_id=can_id,
+                is_extended_id=False,
+                is_remote_frame=remote,
+                data=data,
+                check=False,
+            )
+        )

@@ -1,0 +1,119 @@
+"""The simulated EPOS3's own data and the small records around it: configuration,
+fault injection, heartbeat watches, NMT and EMCY codes, and the unit conversions.
+
+The conversions are public so that a test (or a second backend) can compute the torque
+the drive applies from the raw PDO value bit for bit as the drive does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from dmcd.errors import ConfigError
+
+NMT_BOOT = 0x00
+NMT_STOPPED = 0x04
+NMT_OPERATIONAL = 0x05
+NMT_PRE_OPERATIONAL = 0x7F
+
+MODE_CST = 10
+MODE_CURRENT = -3
+
+EMCY_OVERCURRENT = 0x2310
+EMCY_HEARTBEAT = 0x8130
+EMCY_GENERIC = 0x1000
+
+
+def cst_torque_nm(target_permille: int, rated_torque_mnm: int) -> float:
+    """Torque (N·m) of a CST target 0x6071 (‰ of rated) with 0x6076 in mN·m, as the sim does."""
+    return target_permille * (rated_torque_mnm * 1e-6)
+
+
+def current_mode_torque_nm(current_ma: int, torque_constant_unm_per_a: int) -> float:
+    """Torque (N·m) of a current-mode setpoint 0x2030 (mA) with 0x6410:6 in µN·m/A."""
+    return current_ma * (torque_constant_unm_per_a * 1e-9)
+
+
+def error_register_bits(code: int) -> int:
+    """Error register 0x1001 bits an EMCY code sets (bit 0, generic, always)."""
+    group = code >> 12
+    if group == 0x2:
+        return 0x03  # current
+    if group == 0x3:
+        return 0x05  # voltage
+    if group == 0x4:
+        return 0x09  # temperature
+    if code >> 8 in (0x81, 0x82):
+        return 0x11  # communication
+    if code >> 8 == 0x86:
+        return 0x21  # device profile specific (CiA 402 control, e.g. following error)
+    if group == 0xF:
+        return 0x81  # manufacturer
+    return 0x01
+
+
+@dataclass(frozen=True)
+class SimDriveConfig:
+    """The simulated drive's own data; defaults: the reference cart of SPEC §6.
+
+    ``rated_torque_nm`` goes to 0x6076 (mN·m) and ``torque_constant_nm_per_a`` to
+    0x6410:6 (µN·m/A) at every reset; 0x1018 gets the identity (serial = base + node id).
+    """
+
+    rated_torque_nm: float = 0.25
+    torque_constant_nm_per_a: float = 0.05
+    overcurrent_torque_nm: float = 0.75  # hard limit: beyond it EMCY 0x2310 + FAULT
+    quick_stop_speed_m_s: float = 1e-3  # motor speed (cart units) that ends a quick stop
+    quick_stop_timeout_s: float = 1.0  # a quick stop ends after this much simulated time
+    vendor_id: int = 0xFB
+    product_code: int = 0x64400000  # the EPOS3 70/10 of the seed's cart
+    revision: int = 0x00010000
+    serial_base: int = 0x1000_0000
+
+    def __post_init__(self) -> None:
+        for name in ("rated_torque_nm", "torque_constant_nm_per_a", "overcurrent_torque_nm",
+                     "quick_stop_speed_m_s", "quick_stop_timeout_s"):  # fmt: skip
+            value = getattr(self, name)
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float))
+                or not (0.0 < value < float("inf"))
+            ):
+                raise ConfigError(f"{name} must be a finite number > 0, got {value!r}")
+        if not 1 <= round(self.rated_torque_nm * 1e3) < 1 << 32:
+            raise ConfigError(f"rated_torque_nm must be >= 0.001 N·m, got {self.rated_torque_nm}")
+        if not 1 <= round(self.torque_constant_nm_per_a * 1e6) < 1 << 32:
+            raise ConfigError(
+                f"torque_constant_nm_per_a must be >= 1e-6 N·m/A, "
+                f"got {self.torque_constant_nm_per_a}"
+            )
+        for name in ("vendor_id", "product_code", "revision", "serial_base"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < 1 << 32:
+                raise ConfigError(f"{name} must be an integer in 0..0xFFFFFFFF, got {value!r}")
+
+
+@dataclass
+class Faults:
+    """Fault injection (for the reliability tests); set the fields at any time.
+
+    ``drop_tpdos``: the next N TPDO frames are not sent (counts down). ``delay_tpdo_syncs``:
+    each TPDO goes out N SYNCs late, with its stale data. ``freeze_encoder``: position
+    actual keeps its last latched value. ``encoder_offset_counts``: added to the encoder
+    (``SimulatedEpos3.jump_encoder`` adds to it: a lost-count event).
+    """
+
+    drop_tpdos: int = 0
+    delay_tpdo_syncs: int = 0
+    freeze_encoder: bool = False
+    encoder_offset_counts: int = 0
+
+
+@dataclass(slots=True, eq=False)
+class HeartbeatWatch:
+    """One 0x1016 entry: the producer watched, its timeout and the last heartbeat seen."""
+
+    producer: int
+    timeout_ns: int
+    last_ns: int = 0
+    armed: bool = False  # the watch starts at the first heartbeat received

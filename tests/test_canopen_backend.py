@@ -1,0 +1,207 @@
+"""The master over CANopen: SDO set-up, the cycle's frames, malformed frames, equivalence.
+
+Everything runs on python-can ``virtual`` buses on a fresh channel per test, against the
+simulated EPOS3 drives of ``dmcd.sim`` (or, for the frame-level tests, a scripted drive).
+"""
+
+from __future__ import annotations
+
+import struct
+import uuid
+from collections import Counter
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+import pytest
+
+from dmcd.config import apply_overrides
+from dmcd.drives import cia402
+from dmcd.drives.canopen_backend import CanopenDrives
+from dmcd.drives.epos3 import RPDO1, TPDO1, DriveSetupError
+from dmcd.runtime.backends import configure_over_sdo, open_backend
+from dmcd.runtime.simulate import simulate
+from dmcd.schema import Config
+from dmcd.sim import SimDriveConfig, SimulatedCart
+
+T = 1e-3
+UM = 1e-6
+
+
+@pytest.fixture
+def channel() -> Iterator[str]:
+    yield f"test-{uuid.uuid4().hex}"
+
+
+def bus(channel: str) -> can.BusABC:
+    return can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+
+
+# -- set-up over SDO ----------------------------------------------------------------------
+
+
+def test_open_backend_sets_up_and_enables_both_drives() -> None:
+    backend = open_backend(Config(), 0.05)
+    try:
+        assert backend.bus is not None
+        assert backend.bus.enabled
+        states = [cia402.State(d.state) for d in backend.bus.drives]
+        assert states == [cia402.State.OPERATION_ENABLED] * 2
+        fb = backend.drives.sync(0.0)
+        assert fb.ok and fb.counts_a == backend.cart.encoder_counts()[0]
+    finally:
+        backend.close()
+
+
+def test_wrong_vendor_is_refused_naming_node_and_step(channel: str) -> None:
+    master, slave = bus(channel), bus(channel)
+    sim = SimulatedCart(slave, Config().plant, 0.05, T, (1, 2), SimDriveConfig(vendor_id=0x1234))
+    try:
+        with pytest.raises(DriveSetupError, match=r"^node 1: identity check: vendor id 0x00001234"):
+            configure_over_sdo(master, sim, Config(), None, None)
+    finally:
+        sim.close()
+        master.shutdown()
+        slave.shutdown()
+
+
+def test_a_silent_node_times_out_naming_node_and_step(channel: str) -> None:
+    master, slave = bus(channel), bus(channel)
+    sim = SimulatedCart(slave, Config().plant, 0.05, T, (1, 2))
+    config = apply_overrides(Config(), ["drives.node_ids=[1, 3]", "drives.sdo_timeout_s=0.05"])
+    try:
+        with pytest.raises(DriveSetupError, match=r"^node 3: identity check: reading 0x1018:1"):
+            configure_over_sdo(master, sim, config, None, None)
+    finally:
+        sim.close()
+        master.shutdown()
+        slave.shutdown()
+
+
+# -- the cycle's traffic, from a python-can log -------------------------------------------
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".blf", ".log"])
+def test_each_cycle_carries_one_sync_and_one_pdo_each_way_per_drive(
+    tmp_path: Path, suffix: str
+) -> None:
+    path = tmp_path / f"run{suffix}"
+    result = simulate(Config(), 0.0501, 0.05, 0.5, canlog=str(path))
+    messages = list(can.LogReader(str(path)))
+    syncs = [m.timestamp for m in messages if m.arbitration_id == 0x080]
+    assert len(syncs) >= result.metrics["cycles"]
+    start, end = syncs[-result.metrics["cycles"]], syncs[-1]  # the run, after enabling
+    steady = [m for m in messages if start <= m.timestamp < end]
+    n = sum(1 for m in steady if m.arbitration_id == 0x080)
+    assert n == result.metrics["cycles"] - 1
+    counts = Counter(m.arbitration_id for m in steady)
+    for cob in (0x181, 0x182, 0x201, 0x202):
+        assert counts[cob] == n, hex(cob)
+    assert not [m for m in steady if 0x580 <= m.arbitration_id <= 0x67F]  # no SDO in the cycle
+    # heartbeats at their 100 ms period: master and both drives
+    for cob in (0x77F, 0x701, 0x702):
+        assert abs(counts[cob] - n / 100) <= 1, hex(cob)
+    assert set(counts) <= {0x080, 0x181, 0x182, 0x201, 0x202, 0x77F, 0x701, 0x702}
+
+
+# -- malformed frames, with a scripted drive ----------------------------------------------
+
+
+def scripted(channel: str) -> tuple[CanopenDrives, can.BusABC]:
+    master, drive = bus(channel), bus(channel)
+    backend = CanopenDrives(master, (1, 2), Config().drives.units(), "cst", T, 127, 0.1)
+    return backend, drive
+
+
+def tpdo(node: int, status: int, counts: int, actual: int = 0) -> can.Message:
+    return can.Message(arbitration_id=0x180 + node, data=TPDO1.pack(status, counts, actual),
+                       is_extended_id=False)  # fmt: skip
+
+
+def test_malformed_frames_are_counted_and_never_used(channel: str) -> None:
+    backend, drive = scripted(channel)
+    try:
+        enabled = cia402.statusword(cia402.State.OPERATION_ENABLED)
+        drive.send(tpdo(1, enabled, 100))
+        drive.send(tpdo(2, enabled, 200))
+        fb = backend.sync(0.0)
+        assert fb.ok and (fb.counts_a, fb.counts_b) == (100, 200)
+        # wrong length, unexpected COB-ID, impossible statusword, garbage EMCY
+        drive.send(can.Message(arbitration_id=0x181, data=b"\x27\x02", is_extended_id=False))
+        drive.send(can.Message(arbitration_id=0x3A5, data=bytes(8), is_extended_id=False))
+        drive.send(tpdo(2, 0x0001, 999))
+        drive.send(can.Message(arbitration_id=0x081, data=b"\x10", is_extended_id=False))
+        fb = backend.sync(T)
+        assert not fb.ok  # neither drive delivered a usable TPDO this cycle
+        assert (fb.counts_a, fb.counts_b) == (100, 200)  # the last good values, not garbage
+        assert backend.anomalies == Counter(
+            {"tpdo_length": 1, "unexpected_cob_id": 1, "impossible_statusword": 1,
+             "emcy_length": 1}
+        )  # fmt: skip
+        assert backend.report_anomalies() == dict(backend.anomalies)
+        assert backend.report_anomalies() == {}  # reported once
+    finally:
+        backend.bus.shutdown()
+        drive.shutdown()
+
+
+def test_rpdo_carries_the_cia402_step_and_torque_only_when_enabled(channel: str) -> None:
+    backend, drive = scripted(channel)
+    try:
+        backend.enable()
+        drive.send(tpdo(1, cia402.statusword(cia402.State.SWITCH_ON_DISABLED), 0))
+        drive.send(tpdo(2, cia402.statusword(cia402.State.OPERATION_ENABLED), 0))
+        backend.sync(0.0)
+        backend.command(0.1, -0.1)
+        frames = {}
+        while (m := drive.recv(0.0)) is not None:
+            frames[m.arbitration_id] = m
+        cw_a, torque_a = RPDO1.unpack(frames[0x201].data)
+        cw_b, torque_b = RPDO1.unpack(frames[0x202].data)
+        assert cw_a == cia402.CW_SHUTDOWN and torque_a == 0  # not enabled: no torque
+        assert cw_b == cia402.CW_ENABLE_OPERATION and torque_b == -400  # -0.1 N·m = -400 ‰
+        assert 0x080 in frames and 0x77F in frames  # SYNC and the master heartbeat
+        assert frames[0x77F].data == b"\x05"
+    finally:
+        backend.bus.shutdown()
+        drive.shutdown()
+
+
+# -- over the bus as over the direct backend ----------------------------------------------
+
+
+def test_over_can_the_figure_3_move_matches_the_direct_backend_within_quantisation() -> None:
+    can_m = simulate(Config(), 0.10, 0.05).metrics
+    direct_m = simulate(apply_overrides(Config(), ["drives.bus=direct"]), 0.10, 0.05).metrics
+    assert can_m["missed_feedback"] == 0 and can_m["bus_anomalies"] == {}
+    for m in (can_m, direct_m):
+        assert m["settle_time"] is not None and abs(m["final_error"]) <= 3 * UM
+    # torques pass through 1 ‰ of 0.25 N·m: the runs differ by that quantisation only
+    assert abs(can_m["final_error"] - direct_m["final_error"]) <= 2 * UM
+    assert can_m["rms_following_error"] == pytest.approx(direct_m["rms_following_error"], rel=0.05)
+    assert can_m["energy"] == pytest.approx(direct_m["energy"], rel=0.05)
+
+
+def test_lockstep_over_can_is_bit_for_bit_repeatable() -> None:
+    first = simulate(Config(), 0.0501, 0.05, 0.4)
+    second = simulate(Config(), 0.0501, 0.05, 0.4)
+    assert [tuple(map(float.hex, r)) for r in first.rows] == [
+        tuple(map(float.hex, r)) for r in second.rows
+    ]
+
+
+def test_current_mode_positions_like_cst() -> None:
+    m = simulate(apply_overrides(Config(), ["drives.mode=current"]), 0.10, 0.05).metrics
+    assert m["settle_time"] is not None and abs(m["final_error"]) <= 3 * UM
+
+
+def test_canlog_needs_a_bus() -> None:
+    from dmcd.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="--canlog"):
+        simulate(apply_overrides(Config(), ["drives.bus=direct"]), 0.1, 0.05, 0.1, canlog="x.asc")
+
+
+def test_struct_codecs_are_eight_and_four_bytes() -> None:
+    assert TPDO1.size == 8 and RPDO1.size == 4
+    assert struct.calcsize("<Hih") == 8
