@@ -61,9 +61,12 @@ def traffic(config: Config) -> dict[str, Any]:
         path = Path(tmp) / "run.log"
         result = simulate(config, FIG3[1], FIG3[0], canlog=str(path))
         messages = list(can.LogReader(str(path)))
-    syncs = [m.timestamp for m in messages if m.arbitration_id == 0x080]
-    start, end = syncs[0], syncs[-1]
-    steady = [m for m in messages if start <= m.timestamp < end]
+    # the run's cycles: its SYNCs are the last `cycles` ones (set-up SDO and the CiA 402
+    # enable cycles come before)
+    sync_at = [i for i, m in enumerate(messages) if m.arbitration_id == 0x080]
+    run_syncs = sync_at[-result.metrics["cycles"]:]
+    steady = messages[run_syncs[0] : run_syncs[-1]]
+    before = messages[: run_syncs[0]]
     cycles = sum(1 for m in steady if m.arbitration_id == 0x080)
     counts = Counter(classify(m.arbitration_id, d.node_ids, d.master_node_id) for m in steady)
     bits = sum(frame_bits(m.dlc)[0] for m in steady)
@@ -74,6 +77,9 @@ def traffic(config: Config) -> dict[str, Any]:
         "cycles": cycles,
         "run_cycles": result.metrics["cycles"],
         "frames_in_log": len(messages),
+        "before_the_run": dict(
+            Counter(classify(m.arbitration_id, d.node_ids, d.master_node_id) for m in before)
+        ),
         "per_cycle": {k: v / cycles for k, v in sorted(counts.items())},
         "bus_time_per_cycle_us": per_cycle_us,
         "bus_time_per_cycle_worst_us": worst_us,
@@ -108,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     t = report["traffic"]
     print(f"steady state over {t['cycles']} cycles (log of {t['frames_in_log']} frames):\n")
+    print(f"before the run (set-up and enabling): {t['before_the_run']}\n")
     print("| frame | per cycle |")
     print("|---|---:|")
     for name, n in t["per_cycle"].items():

@@ -119,8 +119,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=int, default=5, help="runs per figure (median reported)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
-    base = Config()
-    ppipi = SCENARIOS["ppipi"].config()
+    base = apply_overrides(Config(), ["drives.bus=direct"])  # bench_bus.py times the bus
+    ppipi = SCENARIOS["ppipi"].config(base)
     cases: dict[str, Callable[[], dict[str, float]]] = {}
     ctrl = controller_calls(base)
     ctrl3 = controller_calls(ppipi)

@@ -311,3 +311,30 @@ def test_subprocess_python_m_dmcd_cli_simulate() -> None:
     assert done.returncode == 0, done.stderr
     doc = json.loads(done.stdout)
     assert doc == simulate(Config(), 0.0501, 0.05).metrics  # the same bits in another process
+
+
+def test_canlog_writes_a_log_that_python_can_reads_back(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    import can
+
+    path = tmp_path / "move.asc"
+    status, out, err = run(capsys, *SHORT, "--canlog", str(path))
+    assert status == 0, err
+    assert f"wrote            {path}" in out
+    assert "virtual CAN" in out and "no anomalies" in out
+    frames = list(can.LogReader(str(path)))
+    assert sum(1 for m in frames if m.arbitration_id == 0x080) >= 300  # one SYNC a cycle
+
+
+def test_canlog_and_bus_arguments_are_checked(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    status, _, err = run(capsys, *SHORT, "--canlog", str(tmp_path / "x.txt"))
+    assert status == 2 and "--canlog must end in .asc, .blf, .log" in err
+    status, _, err = run(capsys, *SHORT, "--bus", "direct", "--canlog", str(tmp_path / "x.asc"))
+    assert status == 2 and "--canlog needs a CAN bus" in err
+    status, _, err = run(capsys, *SHORT, "--bus", "socketcan")
+    assert status == 2 and "--bus" in err
+    direct = figures(capsys, *SHORT, "--bus", "direct")
+    assert direct["bus"] == "direct"
