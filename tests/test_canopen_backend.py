@@ -205,3 +205,26 @@ def test_canlog_needs_a_bus() -> None:
 def test_struct_codecs_are_eight_and_four_bytes() -> None:
     assert TPDO1.size == 8 and RPDO1.size == 4
     assert struct.calcsize("<Hih") == 8
+
+
+def test_the_log_can_never_break_the_cycle(tmp_path: Path) -> None:
+    """python-can's BLF writer reads trailing digits of a channel name as a channel number
+    (and fails past 65535); SafeLog drops the channel and counts what it cannot write."""
+    from dmcd.runtime.backends import SafeLog
+
+    writer = can.Logger(str(tmp_path / "x.blf"))
+    log = SafeLog(writer)
+    msg = can.Message(arbitration_id=0x181, data=bytes(8), is_extended_id=False,
+                      channel="dmcd-sim-0123456789")  # fmt: skip
+    log.on_message_received(msg)
+    writer.stop()
+    assert log.errors == 0
+    assert [m.arbitration_id for m in can.LogReader(str(tmp_path / "x.blf"))] == [0x181]
+
+    class Broken(can.Listener):
+        def on_message_received(self, msg: can.Message) -> None:
+            raise OSError("disk full")
+
+    broken = SafeLog(Broken())
+    broken.on_message_received(msg)
+    assert broken.errors == 1

@@ -28,6 +28,29 @@ from dmcd.schema import Config
 from dmcd.sim import SimDriveConfig, SimulatedCart
 
 
+class SafeLog(can.Listener):
+    """A log writer that can never break the cycle or the set-up: a frame it cannot write
+    is counted, not raised; the channel is dropped (a virtual bus names it by a string)."""
+
+    def __init__(self, writer: can.Listener) -> None:
+        self.writer = writer
+        self.errors = 0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        try:
+            self.writer.on_message_received(
+                can.Message(timestamp=msg.timestamp, arbitration_id=msg.arbitration_id,
+                            is_extended_id=msg.is_extended_id, is_error_frame=msg.is_error_frame,
+                            is_remote_frame=msg.is_remote_frame, dlc=msg.dlc, data=msg.data,
+                            is_rx=msg.is_rx, check=False)
+            )  # fmt: skip
+        except Exception:
+            self.errors += 1
+
+    def stop(self) -> None:
+        pass  # the writer is stopped by the backend's closer
+
+
 @dataclass
 class Backend:
     """An open backend: the drives, the simulated plant (the truth), and how to close."""
@@ -76,7 +99,8 @@ def open_backend(
         direct = DirectDrives(config.plant, x0_m, period, d.torque_delay_cycles)
         return Backend(direct, direct.cart, stack)
     try:
-        channel = f"dmcd-sim-{uuid.uuid4().hex}"
+        # no trailing digits: python-can's log writers read those as a channel number
+        channel = f"dmcd-sim-{uuid.uuid4().hex}-virtual"
         master_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
         stack.callback(master_bus.shutdown)
         sim_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
@@ -89,8 +113,9 @@ def open_backend(
         stack.callback(sim.close)
         logger: Any = None
         if canlog is not None:
-            logger = can.Logger(canlog)
-            stack.callback(logger.stop)
+            writer = can.Logger(canlog)
+            stack.callback(writer.stop)
+            logger = SafeLog(writer)
         configure_over_sdo(master_bus, sim, config, logger, progress)
         drives = CanopenDrives(
             master_bus, tuple(d.node_ids), d.units(), d.mode, period,  # type: ignore[arg-type]
@@ -119,6 +144,9 @@ def configure_over_sdo(
 
         def on_message_received(self, msg: can.Message) -> None:
             logger.on_message_received(msg)
+
+        def stop(self) -> None:  # the log outlives the set-up
+            pass
 
     listeners = [*network.listeners, *([Tap()] if logger is not None else [])]
     notifier = can.Notifier(bus, listeners, 0.05)

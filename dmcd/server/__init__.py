@@ -1,0 +1,1 @@
+"""The command socket: newline-delimited JSON-RPC 2.0 (``protocol``, pure) and its server."""
