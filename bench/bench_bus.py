@@ -64,7 +64,7 @@ def traffic(config: Config) -> dict[str, Any]:
     # the run's cycles: its SYNCs are the last `cycles` ones (set-up SDO and the CiA 402
     # enable cycles come before)
     sync_at = [i for i, m in enumerate(messages) if m.arbitration_id == 0x080]
-    run_syncs = sync_at[-result.metrics["cycles"]:]
+    run_syncs = sync_at[-result.metrics["cycles"] - 1 : -1]  # close() sends one more
     steady = messages[run_syncs[0] : run_syncs[-1]]
     before = messages[: run_syncs[0]]
     cycles = sum(1 for m in steady if m.arbitration_id == 0x080)

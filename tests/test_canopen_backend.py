@@ -88,12 +88,18 @@ def test_each_cycle_carries_one_sync_and_one_pdo_each_way_per_drive(
     path = tmp_path / f"run{suffix}"
     result = simulate(Config(), 0.0501, 0.05, 0.5, canlog=str(path))
     messages = list(can.LogReader(str(path)))
-    syncs = [m.timestamp for m in messages if m.arbitration_id == 0x080]
-    assert len(syncs) >= result.metrics["cycles"]
-    start, end = syncs[-result.metrics["cycles"]], syncs[-1]  # the run, after enabling
-    steady = [m for m in messages if start <= m.timestamp < end]
+    sync_at = [i for i, m in enumerate(messages) if m.arbitration_id == 0x080]
+    cycles = result.metrics["cycles"]
+    # set-up and enabling come first; close() ends with one more SYNC and an NMT stop
+    run = sync_at[-cycles - 1 : -1]
+    assert len(run) == cycles
+    steady = messages[run[0] : run[-1]]
     n = sum(1 for m in steady if m.arbitration_id == 0x080)
-    assert n == result.metrics["cycles"] - 1
+    assert n == cycles - 1
+    tail = messages[sync_at[-1] :]
+    assert [m.arbitration_id for m in tail].count(0x000) == 2  # NMT stop to both drives
+    setup = messages[: run[0]]
+    assert sum(1 for m in setup if 0x601 <= m.arbitration_id <= 0x602) > 20  # SDO requests
     counts = Counter(m.arbitration_id for m in steady)
     for cob in (0x181, 0x182, 0x201, 0x202):
         assert counts[cob] == n, hex(cob)
@@ -228,3 +234,83 @@ def test_the_log_can_never_break_the_cycle(tmp_path: Path) -> None:
     broken = SafeLog(Broken())
     broken.on_message_received(msg)
     assert broken.errors == 1
+
+
+# -- faults end in disabled drives, never in a silent re-enable ---------------------------
+
+
+def run_cycles(backend: object, runner: object, n: int, k0: int = 0) -> None:
+    for k in range(k0, k0 + n):
+        runner.cycle(k * T)  # type: ignore[attr-defined]
+
+
+def runner_on(backend: object) -> object:
+    from dmcd.runtime.runner import COLUMNS, Runner
+    from dmcd.runtime.simulate import build_loop
+    from dmcd.runtime.telemetry import Telemetry
+
+    return Runner(build_loop(Config()), backend.drives, T, Telemetry(COLUMNS, 64))  # type: ignore[attr-defined]
+
+
+def test_a_drive_fault_is_latched_and_both_drives_stay_disabled() -> None:
+    backend = open_backend(Config(), 0.05)
+    try:
+        assert backend.sim is not None and backend.bus is not None
+        runner = runner_on(backend)
+        run_cycles(backend, runner, 20)
+        backend.sim.drives[0].raise_fault(0x2310)
+        run_cycles(backend, runner, 200, 20)
+        assert backend.bus.fault is not None and "0x2310" in backend.bus.fault
+        assert runner.fault == backend.bus.fault  # type: ignore[attr-defined]
+        states = [d.state for d in backend.sim.drives]
+        assert states[0] == cia402.State.FAULT  # no fault reset behind anyone's back
+        assert states[1] != cia402.State.OPERATION_ENABLED
+        assert [d.torque_nm for d in backend.sim.drives] == [0.0, 0.0]
+        assert not backend.bus.enable()  # refused until reset
+        backend.bus.reset()
+        assert backend.bus.enable()
+        run_cycles(backend, runner, 20, 220)
+        assert backend.bus.enabled  # reset cleared it: the drives come back on request
+    finally:
+        backend.close()
+
+
+def test_a_lost_master_heartbeat_ends_in_a_latched_fault() -> None:
+    backend = open_backend(Config(), 0.05)
+    try:
+        assert backend.bus is not None and backend.sim is not None
+        runner = runner_on(backend)
+        run_cycles(backend, runner, 10)
+        backend.bus.heartbeat_every = 10**9  # the master falls silent (its cycle goes on)
+        run_cycles(backend, runner, 800, 10)
+        assert backend.bus.fault is not None and "0x8130" in backend.bus.fault
+        assert all(d.state != cia402.State.OPERATION_ENABLED for d in backend.sim.drives)
+        assert [d.torque_nm for d in backend.sim.drives] == [0.0, 0.0]
+    finally:
+        backend.close()
+
+
+def test_close_takes_the_torque_off_at_once() -> None:
+    backend = open_backend(Config(), 0.05)
+    assert backend.sim is not None
+    sim = backend.sim
+    runner = runner_on(backend)
+    run_cycles(backend, runner, 30)
+    assert any(d.torque_nm != 0.0 for d in sim.drives)  # holding: the preload is on
+    backend.close()
+    assert [d.torque_nm for d in sim.drives] == [0.0, 0.0]
+    assert all(d.state != cia402.State.OPERATION_ENABLED for d in sim.drives)
+
+
+def test_remote_and_extended_frames_are_counted_not_decoded(channel: str) -> None:
+    backend, drive = scripted(channel)
+    try:
+        drive.send(can.Message(arbitration_id=0x181, is_remote_frame=True, dlc=8,
+                               is_extended_id=False))  # fmt: skip
+        drive.send(can.Message(arbitration_id=0x181, data=bytes(8), is_extended_id=True))
+        fb = backend.sync(0.0)
+        assert not fb.ok
+        assert backend.anomalies["remote_or_extended_frame"] == 2
+    finally:
+        backend.bus.shutdown()
+        drive.shutdown()

@@ -15,7 +15,7 @@ bounds the wait for the TPDOs.
 from __future__ import annotations
 
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -60,8 +60,9 @@ class DriveStatus:
     controlword: int = 0
     target: cia402.State = cia402.State.SWITCH_ON_DISABLED
     nmt_state: int = -1  # last heartbeat byte (0x05 operational, 0x7F pre-op, 0 boot-up)
-    emcy: list[tuple[float, int, int]] = field(default_factory=list)  # (t, code, register)
+    emcy: deque[tuple[float, int, int]] = field(default_factory=lambda: deque(maxlen=32))
     tpdo_seen: bool = False
+    was_enabled: bool = False  # reached Operation enabled since the last enable request
 
 
 class CanopenDrives:
@@ -104,6 +105,7 @@ class CanopenDrives:
         self.cycle = 0
         self.t_s = 0.0
         self.log_offset_s = 0.0  # added to the cycle's time in frame timestamps
+        self.fault: str | None = None  # latched: a drive left Operation enabled, or an EMCY
         self.anomalies: Counter[str] = Counter()
         self._reported: Counter[str] = Counter()
         self.frames_in = 0
@@ -111,13 +113,29 @@ class CanopenDrives:
 
     # -- commands from the shell (between cycles) -------------------------------------------
 
-    def enable(self) -> None:
+    def enable(self) -> bool:
+        """Walk both drives to Operation enabled; refused (False) while a fault is latched."""
+        if self.fault is not None:
+            return False
         for d in self.drives:
             d.target = cia402.State.OPERATION_ENABLED
+            d.was_enabled = False
+        return True
 
     def disable(self) -> None:
         for d in self.drives:
             d.target = cia402.State.SWITCH_ON_DISABLED
+
+    def reset(self) -> None:
+        """Clear the latched fault: fault-reset edges go out until the drives leave FAULT."""
+        self.fault = None
+        self.disable()
+
+    def _latch(self, reason: str) -> None:
+        """Any drive trouble while enabled ends in both drives disabled, reason kept."""
+        if self.fault is None:
+            self.fault = reason
+        self.disable()
 
     @property
     def enabled(self) -> bool:
@@ -159,7 +177,7 @@ class CanopenDrives:
         while (msg := recv(0.0)) is not None:  # whatever else is already there
             self._receive(msg)
         ok = a.tpdo_seen and b.tpdo_seen
-        return Feedback(t_s, a.counts, b.counts, ok)
+        return Feedback(t_s, a.counts, b.counts, ok, fault=self.fault)
 
     def _receive(self, msg: can.Message) -> None:
         self.frames_in += 1
@@ -170,12 +188,16 @@ class CanopenDrives:
         if msg.is_error_frame:
             self.anomalies["error_frame"] += 1
             return
+        if msg.is_remote_frame or msg.is_extended_id:
+            self.anomalies["remote_or_extended_frame"] += 1  # legal on a bus, never ours
+            return
+        data = msg.data
         i = self.tpdo_of.get(cob)
         if i is not None:
-            if msg.dlc != TPDO1.size:
+            if len(data) != TPDO1.size:
                 self.anomalies["tpdo_length"] += 1
                 return
-            status, counts, actual = TPDO1.unpack_from(msg.data)
+            status, counts, actual = TPDO1.unpack_from(data)
             state = cia402.decode(status)
             if state == cia402.State.UNKNOWN:
                 self.anomalies["impossible_statusword"] += 1
@@ -183,22 +205,36 @@ class CanopenDrives:
             d = self.drives[i]
             d.statusword, d.state, d.counts, d.actual = status, state, counts, actual
             d.tpdo_seen = True
+            if state == cia402.State.OPERATION_ENABLED:
+                d.was_enabled = True
+            elif d.was_enabled and d.target == cia402.State.OPERATION_ENABLED:
+                code = d.emcy[-1][1] if d.emcy else 0
+                self._latch(f"node {d.node_id}: left Operation enabled for {state.name} "
+                            f"(last EMCY 0x{code:04X})")  # fmt: skip
             return
         i = self.heartbeat_of.get(cob)
         if i is not None:
-            if msg.dlc != 1:
+            if len(data) != 1:
                 self.anomalies["heartbeat_length"] += 1
                 return
-            self.drives[i].nmt_state = msg.data[0]
+            d = self.drives[i]
+            d.nmt_state = data[0]
+            if data[0] != 0x05 and d.was_enabled and d.target == cia402.State.OPERATION_ENABLED:
+                self._latch(f"node {d.node_id}: NMT state 0x{data[0]:02X} while enabled")
             return
         i = self.emcy_of.get(cob)
         if i is not None:
-            if msg.dlc != EMCY.size:
+            if len(data) != EMCY.size:
                 self.anomalies["emcy_length"] += 1
                 return
-            code, register, _ = EMCY.unpack_from(msg.data)
-            self.drives[i].emcy.append((self.t_s, code, register))
+            code, register, _ = EMCY.unpack_from(data)
+            d = self.drives[i]
+            d.emcy.append((self.t_s, code, register))
             self.anomalies["emcy"] += 1
+            if code != 0 and d.target == cia402.State.OPERATION_ENABLED:
+                self._latch(
+                    f"node {d.node_id}: EMCY 0x{code:04X} (error register 0x{register:02X})"
+                )
             return
         self.anomalies["unexpected_cob_id"] += 1
 
@@ -209,8 +245,10 @@ class CanopenDrives:
             state = d.state
             if state == d.target:
                 cw = HOLD_WORD.get(state, cia402.CW_DISABLE_VOLTAGE)
-            elif state == cia402.State.UNKNOWN:
-                cw = cia402.CW_DISABLE_VOLTAGE
+            elif state == cia402.State.UNKNOWN or (
+                self.fault is not None and state == cia402.State.FAULT
+            ):
+                cw = cia402.CW_DISABLE_VOLTAGE  # a latched fault is never reset by itself
             else:
                 cw = cia402.next_controlword(state, d.target, d.controlword)
             d.controlword = cw
@@ -223,12 +261,28 @@ class CanopenDrives:
             self._send(msg)
 
     def close(self) -> None:
-        """Torque off and disable voltage on both drives (one last RPDO each)."""
+        """Torque off and voltage disabled on both drives, then NMT stop.
+
+        The RPDOs are synchronous: one more SYNC makes them act (and, in lockstep, the
+        simulated drives process it) before the NMT stop ends PDO traffic.
+        """
         self.disable()
         for d, msg in zip(self.drives, self.rpdo_msgs, strict=True):
             d.controlword = cia402.CW_DISABLE_VOLTAGE
             RPDO1.pack_into(msg.data, 0, cia402.CW_DISABLE_VOLTAGE, 0)
             self._send(msg)
+        self._send(self.sync_msg)
+        if self.pump is not None:
+            self.pump()
+        for d in self.drives:
+            self._send(can.Message(arbitration_id=0x000, data=bytes((0x02, d.node_id)),
+                                   is_extended_id=False))  # fmt: skip
+        if self.pump is not None:
+            self.pump()
+        while (last := self.bus.recv(0.0)) is not None:  # the last TPDOs: logged, not used
+            if self.listener is not None:
+                last.timestamp = self.t_s
+                self.listener.on_message_received(last)
 
     # -- between cycles ---------------------------------------------------------------------
 

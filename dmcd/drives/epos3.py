@@ -65,7 +65,7 @@ class Epos3Setup:
     abort_connection: Literal["fault", "disable_voltage", "quick_stop"]
     rated_torque_mnm: int
     max_torque_permille: int
-    torque_constant_unm_per_a: int
+    current_limit_ma: int
     sdo_timeout_s: float
 
 
@@ -160,14 +160,17 @@ def configure(
     step("torque limits")
     sdo.write(0x6076, 0, "<I", setup.rated_torque_mnm)
     sdo.write(0x6072, 0, "<H", setup.max_torque_permille)
-    if setup.mode == "current":
-        sdo.write(0x6410, 6, "<I", setup.torque_constant_unm_per_a)
+    if setup.mode == "current":  # an EPOS limits current mode by its output current limit
+        sdo.write(0x6410, 2, "<H", setup.current_limit_ma)
     step("read-back")
     checks = (
         (0x6061, 0, "<b", mode, "mode of operation display"),
         (0x1016, 1, "<I", consumer, "heartbeat consumer"),
         (0x6007, 0, "<h", ABORT_OPTION[setup.abort_connection], "abort connection option"),
         (0x6072, 0, "<H", setup.max_torque_permille, "max torque"),
+        (0x6076, 0, "<I", setup.rated_torque_mnm, "motor rated torque (mNm)"),
+        (0x1A00, 1, "<I", TPDO1_MAP[setup.mode][0], "TPDO1 entry 1"),
+        (0x1600, 2, "<I", RPDO1_MAP[setup.mode][1], "RPDO1 entry 2"),
         (0x1A00, 0, "<B", len(TPDO1_MAP[setup.mode]), "TPDO1 mapping"),
         (0x1600, 0, "<B", len(RPDO1_MAP[setup.mode]), "RPDO1 mapping"),
     )

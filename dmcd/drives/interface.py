@@ -14,7 +14,8 @@ class Feedback(NamedTuple):
     """Both drives' encoders latched at the cycle's SYNC; ``ok`` is False if one is missing.
 
     ``scale_m`` is the cart's linear scale (m, floored to its resolution) when the cart has
-    one, NaN otherwise.
+    one, NaN otherwise. ``fault`` names a drive fault the backend has latched (a drive that
+    left Operation enabled, an EMCY): the runner then takes the torque off and keeps it.
     """
 
     t_s: float
@@ -22,6 +23,7 @@ class Feedback(NamedTuple):
     counts_b: int
     ok: bool
     scale_m: float = math.nan
+    fault: str | None = None
 
 
 class DrivePair(Protocol):

@@ -8,6 +8,7 @@ caller's thread, so a run is bit-for-bit repeatable.
 
 from __future__ import annotations
 
+import threading
 import uuid
 from collections.abc import Callable
 from contextlib import ExitStack
@@ -35,8 +36,14 @@ class SafeLog(can.Listener):
     def __init__(self, writer: can.Listener) -> None:
         self.writer = writer
         self.errors = 0
+        # set-up logs from two threads (the Notifier's and the master's): one at a time
+        self.lock = threading.Lock()
 
     def on_message_received(self, msg: can.Message) -> None:
+        with self.lock:
+            self._write(msg)
+
+    def _write(self, msg: can.Message) -> None:
         try:
             self.writer.on_message_received(
                 can.Message(timestamp=msg.timestamp, arbitration_id=msg.arbitration_id,
@@ -59,10 +66,27 @@ class Backend:
     cart: Cart
     closer: ExitStack
     bus: CanopenDrives | None = None
+    sim: SimulatedCart | None = None
+
+    def report(self) -> dict[str, int]:
+        """Log what grew on the bus since the last report (between cycles, never in one)."""
+        if self.bus is None:
+            return {}
+        grown = self.bus.report_anomalies()
+        if self.sim is not None:
+            counters = {"sim_malformed_frames": self.sim.malformed_frames,
+                        "sim_unknown_frames": self.sim.unknown_frames,
+                        "sim_handler_errors": self.sim.handler_errors}  # fmt: skip
+            for name, value in counters.items():
+                self.bus.anomalies[name] = value
+            grown.update(self.bus.report_anomalies())
+        return grown
 
     def close(self) -> None:
-        self.drives.close()
-        self.closer.close()
+        try:
+            self.drives.close()
+        finally:
+            self.closer.close()
 
 
 def setups(config: Config) -> list[Epos3Setup]:
@@ -78,7 +102,7 @@ def setups(config: Config) -> list[Epos3Setup]:
             abort_connection=d.abort_connection,
             rated_torque_mnm=units.rated_torque_mnm,
             max_torque_permille=units.max_torque_permille(d.torque_max_nm),
-            torque_constant_unm_per_a=units.torque_constant_unm_per_a,
+            current_limit_ma=min(0xFFFF, units.torque_to_ma(d.torque_max_nm)),
             sdo_timeout_s=d.sdo_timeout_s,
         )
         for node_id in d.node_ids
@@ -122,7 +146,7 @@ def open_backend(
             d.master_node_id, d.master_heartbeat_ms / 1000.0, pump=sim.pump, listener=logger,
         )  # fmt: skip
         enable(drives, d.enable_timeout_cycles, period)
-        return Backend(drives, sim.cart, stack, drives)
+        return Backend(drives, sim.cart, stack, drives, sim)
     except BaseException:
         stack.close()
         raise
@@ -149,13 +173,26 @@ def configure_over_sdo(
             pass
 
     listeners = [*network.listeners, *([Tap()] if logger is not None else [])]
+    if logger is not None:  # the master's own set-up frames (SDO requests, NMT) too
+        send = network.send_message
+
+        def logged(can_id: int, data: bytes, remote: bool = False) -> None:
+            send(can_id, data, remote)
+            logger.on_message_received(
+                can.Message(arbitration_id=can_id, data=bytes(data), is_extended_id=False,
+                            is_remote_frame=remote, is_rx=False, check=False)
+            )  # fmt: skip
+
+        network.send_message = logged  # type: ignore[method-assign]
     notifier = can.Notifier(bus, listeners, 0.05)
-    sim.start_thread()
     try:
-        for setup in setups(config):
-            configure(network, load_od(setup.node_id), setup, progress)
+        sim.start_thread()
+        try:
+            for setup in setups(config):
+                configure(network, load_od(setup.node_id), setup, progress)
+        finally:
+            sim.stop_thread()
     finally:
-        sim.stop_thread()
         notifier.stop()
 
 

@@ -60,6 +60,8 @@ class Runner:
         """
         loop = self.loop
         fb = self.drives.sync(t_s)
+        if fb.fault is not None and self.fault is None:
+            self.fault = fb.fault
         if fb.ok and self.fault is None:
             self.missed_in_row = 0
             tau_a, tau_b = loop.step(t_s, fb.counts_a, fb.counts_b, fb.scale_m)

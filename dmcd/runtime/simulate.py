@@ -75,28 +75,36 @@ def simulate(
     if canlog is not None and config.drives.bus == "direct":
         raise ConfigError("--canlog needs a CAN bus: drives.bus is direct")
     backend = open_backend(config, x0_m, canlog)
-    loop = build_loop(config)
-    loop.follow(traj, 0.0, traj.duration, x1_m)
-    cart = backend.cart
-
-    def truth() -> tuple[float, float, float, float]:
-        g_a, g_b = cart.gaps_m()
-        return (cart.x_m, cart.v_m_s, g_a, g_b)
-
-    telemetry = Telemetry(COLUMNS, cycles)
-    runner = Runner(loop, backend.drives, period, telemetry, truth)
     try:
-        runner.run_lockstep(cycles, progress)
+        loop = build_loop(config)
+        loop.follow(traj, 0.0, traj.duration, x1_m)
+        cart = backend.cart
+
+        def truth() -> tuple[float, float, float, float]:
+            g_a, g_b = cart.gaps_m()
+            return (cart.x_m, cart.v_m_s, g_a, g_b)
+
+        telemetry = Telemetry(COLUMNS, cycles)
+        runner = Runner(loop, backend.drives, period, telemetry, truth)
+
+        def tick(done: int) -> None:  # between cycles: bus anomalies, then the caller's
+            backend.report()
+            if progress is not None:
+                progress(done)
+
+        runner.run_lockstep(cycles, tick)
     finally:
-        backend.close()
+        try:
+            backend.report()
+        finally:
+            backend.close()
     rows = telemetry.snapshot()
     metrics = summarise(rows, traj, x0_m, x1_m, config, loop)
     metrics["bus"] = config.drives.bus
     metrics["missed_feedback"] = runner.missed_total
     metrics["fault"] = runner.fault
     if backend.bus is not None:
-        backend.bus.report_anomalies()
-        metrics["bus_anomalies"] = dict(backend.bus.anomalies)
+        metrics["bus_anomalies"] = {k: v for k, v in backend.bus.anomalies.items() if v}
     return SimulationResult(traj, x0_m, x1_m, COLUMNS, rows, metrics)
 
 

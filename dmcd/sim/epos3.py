@@ -131,6 +131,7 @@ class SimulatedEpos3:
         self.abort_option = 0
         self.quick_stop_option = 0
         self.max_permille = 1000
+        self.current_limit_ma = 0
         self.nm_per_permille = 0.0
         self.nm_per_ma = 0.0
         self._permille_per_nm = 0.0
@@ -257,7 +258,10 @@ class SimulatedEpos3:
             if torque > hard or torque < -hard:
                 self.error(EMCY_OVERCURRENT, fault=True)  # → FAULT → torque 0
                 return
-            limit = self.max_permille * self.nm_per_permille
+            if mode == MODE_CURRENT:  # maxon current mode: 0x6410:2 limits, not 0x6072
+                limit = self.current_limit_ma * self.nm_per_ma
+            else:
+                limit = self.max_permille * self.nm_per_permille
             if torque > limit or torque < -limit:
                 limited = True
                 torque = limit if torque > 0.0 else -limit
@@ -268,8 +272,11 @@ class SimulatedEpos3:
             self.limited = limited
             self._refresh_statusword()
 
-    def set_scales(self, rated_mnm: int, kt_unm_per_a: int, max_permille: int) -> None:
-        """New 0x6076, 0x6410:6 and 0x6072: the unit conversions of the torque path."""
+    def set_scales(
+        self, rated_mnm: int, kt_unm_per_a: int, max_permille: int, current_limit_ma: int = 0
+    ) -> None:
+        """New 0x6076, 0x6410:6, 0x6072 and 0x6410:2: the torque path's scales and limits."""
+        self.current_limit_ma = current_limit_ma
         self.nm_per_permille = rated_mnm * 1e-6
         self.nm_per_ma = kt_unm_per_a * 1e-9
         self._permille_per_nm = 1.0 / self.nm_per_permille if rated_mnm else 0.0

@@ -167,7 +167,9 @@ class ObjectGlue:
     def load_application(self) -> None:
         """Caches of the application objects: scales, limits, option codes, mode."""
         d = self.d
-        d.set_scales(self.value(0x6076), self.value(0x6410, 6), self.value(0x6072))
+        d.set_scales(
+            self.value(0x6076), self.value(0x6410, 6), self.value(0x6072), self.value(0x6410, 2)
+        )
         d.abort_option = self.value(0x6007)
         d.quick_stop_option = self.value(0x605A)
         d.mode = self.value(0x6060)

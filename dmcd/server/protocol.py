@@ -1,0 +1,583 @@
+"""The command socket's protocol: newline-delimited JSON-RPC 2.0, framing and validation.
+
+Pure: bytes in, records and bytes out; no sockets, threads, clocks or logging. The server
+feeds each connection's bytes to a :class:`LineBuffer`, hands every line to
+:func:`parse_line`, checks each :class:`Request` with :func:`validate` and answers with
+:func:`response` / :func:`error_response` (and, for a batch, :func:`batch_response`).
+
+Framing: one JSON value per line, UTF-8, ``\\n``-terminated (``\\r\\n`` tolerated), at most
+:data:`MAX_LINE_BYTES` bytes before the newline; blank lines are skipped. A longer line is
+answered once with ``INVALID_REQUEST`` and discarded up to its newline.
+
+Requests: JSON-RPC 2.0 request objects with exactly the members ``jsonrpc`` ("2.0"),
+``method`` (a string), ``params`` (optional, an object) and ``id`` (optional: a string, an
+integer or null; never a boolean or a float). Only *named* parameters are accepted:
+positional (array) ``params`` are an ``INVALID_REQUEST``. A request without ``id`` is a
+notification: the server runs it and sends nothing back, not even an error from
+:func:`validate`; errors found by :func:`parse_line` are always answered (with the
+request's ``id`` when it could be read, else null). A batch (a JSON array of 1 to
+:data:`MAX_BATCH` requests) yields a list with one :class:`Request` or
+:class:`ErrorResponse` per element; an empty or longer batch is one ``INVALID_REQUEST``.
+Nesting deeper than :data:`MAX_DEPTH`, duplicate object keys, NaN and ±Infinity literals
+and integers beyond Python's digit limit are ``PARSE_ERROR``; a number that overflows to
+infinity (``1e400``) parses and is then rejected by :func:`validate`.
+
+Error codes (the ``error.code`` of a response; :data:`ERROR_CODES`)::
+
+    -32700 PARSE_ERROR       the line is not UTF-8 JSON (or is nested too deeply)
+    -32600 INVALID_REQUEST   not a request object, a bad batch, a line too long
+    -32601 METHOD_NOT_FOUND  no such method
+    -32602 INVALID_PARAMS    unknown, missing, mistyped or out-of-range parameter
+    -32603 INTERNAL_ERROR    a bug in the daemon (the request may or may not have run)
+    -32001 OUTSIDE_LIMITS    the target lies outside the configured soft limits
+    -32002 BUSY              a move or track is running (stop it first)
+    -32003 FAULTED           the drives are in fault: ``reset`` first
+    -32004 NOT_ENABLED       the drives are disabled: ``enable`` first
+    -32005 TIMEOUT           ``wait`` timed out before the condition held
+    -32006 OVERLOADED        the command queue is full: retry later
+
+Every ``INVALID_PARAMS`` message names the field and what it must be, e.g.
+``params.vmax must be a number in (0, 1e6] m/s, got -1``, and its ``data`` is
+``{"field": "params.vmax"}``. Units are SI (m, s); the ranges live in :data:`RANGES`.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from itertools import accumulate
+from types import MappingProxyType
+from typing import Any, Final
+
+from dmcd.errors import DmcdError
+from dmcd.trajectory import FUNCTIONS, SIGNALS
+
+MAX_LINE_BYTES: Final = 64 * 1024
+"""Longest request line in bytes, not counting its ``\\n`` (nor a ``\\r`` before it)."""
+MAX_DEPTH: Final = 32
+"""Deepest nesting of arrays and objects in one line (a batch counts as one level)."""
+MAX_BATCH: Final = 32
+"""Most requests in one batch."""
+MAX_REFERENCE_PARAMS: Final = 64
+"""Most members of ``track``'s ``params`` object."""
+MAX_FIELDS: Final = 64
+"""Most names in ``subscribe``'s ``fields``."""
+
+PARSE_ERROR: Final = -32700
+INVALID_REQUEST: Final = -32600
+METHOD_NOT_FOUND: Final = -32601
+INVALID_PARAMS: Final = -32602
+INTERNAL_ERROR: Final = -32603
+OUTSIDE_LIMITS: Final = -32001
+BUSY: Final = -32002
+FAULTED: Final = -32003
+NOT_ENABLED: Final = -32004
+TIMEOUT: Final = -32005
+OVERLOADED: Final = -32006
+
+ERROR_CODES: Mapping[int, str] = MappingProxyType(
+    {
+        PARSE_ERROR: "parse error",
+        INVALID_REQUEST: "invalid request",
+        METHOD_NOT_FOUND: "method not found",
+        INVALID_PARAMS: "invalid params",
+        INTERNAL_ERROR: "internal error",
+        OUTSIDE_LIMITS: "outside the soft limits",
+        BUSY: "busy",
+        FAULTED: "faulted",
+        NOT_ENABLED: "not enabled",
+        TIMEOUT: "timeout",
+        OVERLOADED: "overloaded",
+    }
+)
+"""Every error code dmcd answers with, and its name."""
+
+Id = int | str | None
+"""A request id: a string, an integer (not a boolean) or null."""
+
+TELEMETRY_FIELDS: Mapping[str, str] = MappingProxyType(
+    {
+        "t": "time since start, s",
+        "x": "measured cart position, m",
+        "v": "estimated cart velocity, m/s",
+        "x_ref": "reference position, m",
+        "v_ref": "reference velocity, m/s",
+        "a_ref": "reference acceleration, m/s^2",
+        "u": "controller output force, N",
+        "tau_a": "torque command of motor a, N*m",
+        "tau_b": "torque command of motor b, N*m",
+        "preload": "opposing preload torque, N*m",
+        "zone": "backlash zone of the gain schedule",
+        "state": "daemon state",
+        "jitter_us": "cycle start jitter, us",
+    }
+)
+"""The fields ``subscribe`` can stream, with their meaning and unit."""
+
+WAIT_UNTIL: Final = ("idle", "settled")
+"""Conditions ``wait`` can wait for."""
+
+
+class RpcError(DmcdError):
+    """A JSON-RPC error: ``code`` (see :data:`ERROR_CODES`), ``message`` for a person and
+    optional JSON ``data`` for a program.
+
+    A plain exception rather than a frozen dataclass: a frozen exception breaks
+    ``add_note`` (pytest, hypothesis and ``ExceptionGroup`` tooling call it).
+    """
+
+    def __init__(self, code: int, message: str, data: Any = None) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+        self.data = data
+
+    def __repr__(self) -> str:
+        return f"RpcError(code={self.code}, message={self.message!r}, data={self.data!r})"
+
+    def __str__(self) -> str:
+        return f"{self.message} ({self.code})"
+
+
+@dataclass(frozen=True)
+class Request:
+    """One validated request envelope; ``params`` is read-only, not yet checked by method."""
+
+    id: Id
+    method: str
+    params: Mapping[str, Any]
+    is_notification: bool
+
+
+@dataclass(frozen=True)
+class ErrorResponse:
+    """An error found while parsing, to be answered as is (``id`` null when unreadable)."""
+
+    id: Id
+    error: RpcError
+
+    def to_bytes(self) -> bytes:
+        """The response line."""
+        return error_response(self.id, self.error)
+
+
+@dataclass(frozen=True)
+class LineTooLong:
+    """Marker from :meth:`LineBuffer.feed` for a line longer than ``limit`` bytes."""
+
+    limit: int = MAX_LINE_BYTES
+
+    def response(self) -> ErrorResponse:
+        """The error to answer it with."""
+        return _too_long(self.limit)
+
+
+Parsed = Request | list[Request | ErrorResponse] | ErrorResponse
+"""What :func:`parse_line` returns: one request, a batch, or an error to answer."""
+
+
+# -- framing --------------------------------------------------------------------------------
+
+
+class LineBuffer:
+    """Splits one connection's byte stream into lines; holds at most one partial line.
+
+    Memory is bounded by ``max_line_bytes + 1`` whatever the peer sends.
+    """
+
+    def __init__(self, max_line_bytes: int = MAX_LINE_BYTES) -> None:
+        self.max_line_bytes = max_line_bytes
+        self._pending = bytearray()
+        self._discarding = False
+
+    @property
+    def pending_bytes(self) -> int:
+        """Bytes held of the current, unfinished line."""
+        return len(self._pending)
+
+    def feed(self, data: bytes) -> list[bytes | LineTooLong]:
+        """The lines completed by ``data`` (without ``\\n`` or ``\\r\\n``; blank ones skipped),
+        with one :class:`LineTooLong` in place of each line over the limit."""
+        out: list[bytes | LineTooLong] = []
+        start = 0
+        while (end := data.find(b"\n", start)) >= 0:
+            if self._discarding:
+                self._discarding = False
+            else:
+                self._complete(data, start, end, out)
+            start = end + 1
+        if not self._discarding and start < len(data):
+            size = len(self._pending) + len(data) - start
+            limit = self.max_line_bytes
+            if size > limit + 1 or (size == limit + 1 and data[-1] != 0x0D):
+                out.append(LineTooLong(limit))
+                self._pending.clear()
+                self._discarding = True
+            else:
+                self._pending += data[start:]
+        return out
+
+    def _complete(self, data: bytes, start: int, end: int, out: list[bytes | LineTooLong]) -> None:
+        pending = self._pending
+        # The line's last byte: in data, else the pending part's (-1: the line is empty).
+        last = data[end - 1] if end > start else (pending[-1] if pending else -1)
+        cr = last == 0x0D
+        if len(pending) + end - start - cr > self.max_line_bytes:
+            out.append(LineTooLong(self.max_line_bytes))
+            pending.clear()
+            return
+        line = bytes(pending) + data[start:end] if pending else data[start:end]
+        pending.clear()
+        if cr:
+            line = line[:-1]
+        if line.strip():
+            out.append(line)
+
+
+# -- parsing --------------------------------------------------------------------------------
+
+# A JSON string, or the unterminated rest of one (then the line is invalid JSON anyway):
+# the closing quote is optional so that a match never fails, which keeps the scan linear.
+_STRING = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"?', re.DOTALL)
+_NOT_BRACKET = re.compile(r"[^\[\]{}]+")
+_DELTA = {"[": 1, "{": 1, "]": -1, "}": -1}
+_MEMBERS = frozenset({"jsonrpc", "method", "params", "id"})
+_ABSENT: Any = object()
+
+
+def nesting_depth(text: str) -> int:
+    """Deepest nesting of ``[`` and ``{`` outside strings; linear time, no recursion."""
+    brackets = _NOT_BRACKET.sub("", _STRING.sub("", text))
+    return max(accumulate(map(_DELTA.__getitem__, brackets)), default=0)
+
+
+def parse_line(line: bytes) -> Parsed:
+    """Parse one line into a request, a batch or an error to answer; never raises."""
+    if len(line) > MAX_LINE_BYTES:
+        return _too_long(MAX_LINE_BYTES)
+    try:
+        text = line.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        return ErrorResponse(None, RpcError(PARSE_ERROR, f"invalid UTF-8 at byte {exc.start}"))
+    if nesting_depth(text) > MAX_DEPTH:
+        return ErrorResponse(
+            None, RpcError(PARSE_ERROR, f"JSON nested deeper than {MAX_DEPTH} levels")
+        )
+    try:
+        doc = json.loads(text, parse_constant=_reject_constant, object_pairs_hook=_object)
+    except (ValueError, RecursionError) as exc:
+        return ErrorResponse(None, RpcError(PARSE_ERROR, f"invalid JSON: {_clip(str(exc), 80)}"))
+    if not isinstance(doc, list):
+        return _request(doc)
+    if not doc:
+        return _invalid_request(None, f"empty batch: a batch holds 1 to {MAX_BATCH} requests")
+    if len(doc) > MAX_BATCH:
+        return _invalid_request(
+            None, f"batch of {len(doc)} requests: a batch holds 1 to {MAX_BATCH} requests"
+        )
+    return [_request(item) for item in doc]
+
+
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a number in JSON")
+
+
+def _object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    obj = dict(pairs)
+    if len(obj) != len(pairs):
+        seen: set[str] = set()
+        for key, _ in pairs:
+            if key in seen:
+                raise ValueError(f"duplicate key {_show(key)}")
+            seen.add(key)
+    return obj
+
+
+def _request(doc: Any) -> Request | ErrorResponse:
+    if not isinstance(doc, dict):
+        return _invalid_request(None, f"a request must be a JSON object, got {_show(doc)}")
+    rid = doc.get("id")
+    if not _valid_id(rid):
+        return _invalid_request(None, f"id must be a string, an integer or null, got {_show(rid)}")
+    version = doc.get("jsonrpc", _ABSENT)
+    if version is _ABSENT:
+        return _invalid_request(rid, 'member "jsonrpc": "2.0" is missing')
+    if version != "2.0":
+        return _invalid_request(rid, f'jsonrpc must be "2.0", got {_show(version)}')
+    unknown = sorted(doc.keys() - _MEMBERS)
+    if unknown:
+        return _invalid_request(
+            rid,
+            f"unknown member {_show(unknown[0])}: a request has only jsonrpc, method, params, id",
+        )
+    method = doc.get("method", _ABSENT)
+    if method is _ABSENT:
+        return _invalid_request(rid, 'member "method" is missing')
+    if not isinstance(method, str):
+        return _invalid_request(rid, f"method must be a string, got {_show(method)}")
+    params = doc.get("params", _ABSENT)
+    if params is _ABSENT:
+        params = {}
+    elif isinstance(params, list):
+        return _invalid_request(
+            rid, "params must be an object of named parameters (positional arrays unsupported)"
+        )
+    elif not isinstance(params, dict):
+        return _invalid_request(rid, f"params must be an object, got {_show(params)}")
+    return Request(rid, method, MappingProxyType(params), "id" not in doc)
+
+
+def _valid_id(rid: Any) -> bool:
+    if isinstance(rid, bool):
+        return False
+    return rid is None or isinstance(rid, str | int)
+
+
+def _invalid_request(rid: Id, message: str) -> ErrorResponse:
+    return ErrorResponse(rid, RpcError(INVALID_REQUEST, message))
+
+
+def _too_long(limit: int) -> ErrorResponse:
+    return _invalid_request(None, f"request line longer than {limit} bytes (discarded)")
+
+
+# -- validation -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Range:
+    """An interval of allowed values with its unit; closed unless ``low_open``."""
+
+    low: float
+    high: float
+    unit: str
+    low_open: bool = False
+
+    def __contains__(self, value: object) -> bool:
+        """Whether ``value`` (an int or float; NaN and ±inf never are) lies in the range."""
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            return False
+        above = value > self.low if self.low_open else value >= self.low
+        return above and value <= self.high
+
+    def __str__(self) -> str:
+        return f"{'(' if self.low_open else '['}{_num(self.low)}, {_num(self.high)}] {self.unit}"
+
+
+def _num(x: float) -> str:
+    """A bound for a message: 0.1, 1000, 1e6, 1e-5."""
+    return re.sub(r"e\+?(-?)0*(\d)", r"e\1\2", f"{x:g}")
+
+
+RANGES: Mapping[str, Range] = MappingProxyType(
+    {
+        "position": Range(-1e3, 1e3, "m"),
+        "vmax": Range(0.0, 1e6, "m/s", low_open=True),
+        "amax": Range(0.0, 1e6, "m/s^2", low_open=True),
+        "jmax": Range(0.0, 1e6, "m/s^3", low_open=True),
+        "smax": Range(0.0, 1e6, "m/s^4", low_open=True),
+        "rate_hz": Range(0.1, 1e3, "Hz"),
+        "timeout": Range(0.0, 3600.0, "s", low_open=True),
+    }
+)
+"""Ranges of the numeric parameters (``position`` is a sanity bound: the soft limits are
+the daemon's to check)."""
+
+Check = Callable[[str, Any], Any]
+"""(field name for the message, value) -> normalised value; raises RpcError."""
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter of a method: what it must be, its check, and its default if optional."""
+
+    expected: str
+    check: Check
+    required: bool = True
+    default: Any = None
+
+
+def _number(name: str, required: bool = True, default: float | None = None) -> Param:
+    rng = RANGES[name]
+    expected = f"a number in {rng}"
+
+    def check(field: str, value: Any) -> float:
+        if value not in rng:  # also rejects bool, non-numbers, NaN and ±inf
+            raise _invalid(field, expected, value)
+        return float(value)
+
+    return Param(expected, check, required, default)
+
+
+def _choice(options: tuple[str, ...]) -> Param:
+    expected = f"one of {', '.join(options)}"
+
+    def check(field: str, value: Any) -> str:
+        if not isinstance(value, str) or value not in options:
+            raise _invalid(field, expected, value)
+        return value
+
+    return Param(expected, check)
+
+
+def _object_param(max_members: int) -> Param:
+    expected = f"an object of at most {max_members} members"
+
+    def check(field: str, value: Any) -> dict[str, Any]:
+        if not isinstance(value, Mapping) or len(value) > max_members:
+            raise _invalid(field, expected, value)
+        return dict(value)
+
+    return Param(expected, check)
+
+
+def _fields_param() -> Param:
+    names = tuple(TELEMETRY_FIELDS)
+    expected = f"a non-empty list of at most {MAX_FIELDS} distinct names of {', '.join(names)}"
+
+    def check(field: str, value: Any) -> tuple[str, ...]:
+        if not isinstance(value, list) or not 1 <= len(value) <= MAX_FIELDS:
+            raise _invalid(field, expected, value)
+        seen: set[str] = set()
+        for i, name in enumerate(value):
+            if not isinstance(name, str) or name not in TELEMETRY_FIELDS:
+                raise _invalid(f"{field}[{i}]", f"one of {', '.join(names)}", name)
+            if name in seen:
+                raise _invalid(f"{field}[{i}]", "a name not listed before", name)
+            seen.add(name)
+        return tuple(value)
+
+    return Param(expected, check, required=False, default=names)
+
+
+_NONE: Mapping[str, Param] = MappingProxyType({})
+
+SCHEMAS: Mapping[str, Mapping[str, Param]] = MappingProxyType(
+    {
+        "move": MappingProxyType(
+            {
+                "position": _number("position"),
+                "vmax": _number("vmax", required=False),
+                "amax": _number("amax", required=False),
+                "jmax": _number("jmax", required=False),
+                "smax": _number("smax", required=False),
+            }
+        ),
+        "track": MappingProxyType(
+            {
+                "signal": _choice(SIGNALS),
+                "function": _choice(FUNCTIONS),
+                "params": _object_param(MAX_REFERENCE_PARAMS),
+            }
+        ),
+        "stop": _NONE,
+        "quickstop": _NONE,
+        "enable": _NONE,
+        "disable": _NONE,
+        "reset": _NONE,
+        "set_position": MappingProxyType({"position": _number("position")}),
+        "status": _NONE,
+        "subscribe": MappingProxyType(
+            {
+                "fields": _fields_param(),
+                "rate_hz": _number("rate_hz", required=False, default=10.0),
+            }
+        ),
+        "unsubscribe": _NONE,
+        "wait": MappingProxyType({"until": _choice(WAIT_UNTIL), "timeout": _number("timeout")}),
+    }
+)
+"""Each method's parameters, in the order they are checked."""
+
+METHODS: Final = tuple(SCHEMAS)
+
+
+def validate(method: str, params: Mapping[str, Any]) -> dict[str, Any]:
+    """Check ``params`` against ``method``'s schema; returns every parameter of the method,
+    numbers as floats, lists as tuples, omitted optional ones at their default (None when
+    the daemon's configuration supplies it). Raises RpcError METHOD_NOT_FOUND or
+    INVALID_PARAMS naming the field and what it must be."""
+    schema = SCHEMAS.get(method)
+    if schema is None:
+        raise RpcError(
+            METHOD_NOT_FOUND, f"method {_show(method)} not found; methods: {', '.join(METHODS)}"
+        )
+    for name in params:
+        if name not in schema:
+            field = f"params.{_clip(name, 40)}"
+            known = f"its parameters are {', '.join(schema)}" if schema else "it takes none"
+            raise RpcError(
+                INVALID_PARAMS,
+                f"{field} is not a parameter of {method}: {known}",
+                {"field": field},
+            )
+    out: dict[str, Any] = {}
+    for name, param in schema.items():
+        field = f"params.{name}"
+        if name in params:
+            out[name] = param.check(field, params[name])
+        elif param.required:
+            raise RpcError(
+                INVALID_PARAMS, f"{field} is required: {param.expected}", {"field": field}
+            )
+        else:
+            out[name] = param.default
+    return out
+
+
+def _invalid(field: str, expected: str, value: Any) -> RpcError:
+    return RpcError(
+        INVALID_PARAMS, f"{field} must be {expected}, got {_show(value)}", {"field": field}
+    )
+
+
+def _show(value: Any, limit: int = 40) -> str:
+    """A value as JSON text for a message, clipped (NaN and ±inf spelled as in JavaScript)."""
+    try:
+        text = json.dumps(value, separators=(",", ":"))
+    except (TypeError, ValueError):
+        text = repr(value)
+    return _clip(text, limit)
+
+
+def _clip(text: str, limit: int) -> str:
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+# -- encoding -------------------------------------------------------------------------------
+
+
+def _encode(obj: Mapping[str, Any]) -> bytes:
+    # ASCII escapes keep lone surrogates from the input encodable and newlines out of lines.
+    return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode("ascii") + b"\n"
+
+
+def response(id: Id, result: Any) -> bytes:
+    """A result line. Raises ValueError (NaN, ±inf) or TypeError for a non-JSON result."""
+    return _encode({"jsonrpc": "2.0", "id": id, "result": result})
+
+
+def error_response(id: Id, error: RpcError) -> bytes:
+    """An error line; never raises (``data`` is dropped if it cannot be encoded)."""
+    body: dict[str, Any] = {"code": error.code, "message": error.message}
+    if error.data is not None:
+        body["data"] = error.data
+    try:
+        return _encode({"jsonrpc": "2.0", "id": id, "error": body})
+    except (TypeError, ValueError):
+        del body["data"]
+        return _encode({"jsonrpc": "2.0", "id": id, "error": body})
+
+
+def notification(method: str, params: Mapping[str, Any]) -> bytes:
+    """A notification line (telemetry). Raises ValueError or TypeError for non-JSON params."""
+    return _encode({"jsonrpc": "2.0", "method": method, "params": dict(params)})
+
+
+def batch_response(lines: Iterable[bytes]) -> bytes:
+    """Join the response lines of a batch's elements into one array line; ``b""`` (send
+    nothing) when every element was a notification."""
+    parts = [line.rstrip(b"\n") for line in lines if line]
+    return b"[" + b",".join(parts) + b"]\n" if parts else b""
