@@ -138,3 +138,14 @@ simulation:
   settle_tolerance_m: 3.0e-06
   standstill_window_s: 0.5
   after_move_s: 1.0
+
+# how `dmcd run` serves: the command socket (empty: $DMCD_SOCKET, $XDG_RUNTIME_DIR/dmcd.sock
+# or /run/dmcd/dmcd.sock), soft limits of moves, the simulated cart's start, real-time set-up
+daemon:
+  socket_path: ''
+  soft_min_m: -1.0
+  soft_max_m: 1.0
+  start_position_m: 0.0
+  fifo_priority: 80
+  lock_memory: true
+  settle_window_s: 0.05

@@ -144,8 +144,15 @@ def add_simulate(commands: Any) -> None:
     add_simulate_parser(commands, finite_float, NEGATIVE_NUMBER)
 
 
-COMMANDS: tuple[Callable[[Any], None], ...] = (add_plan_parser, add_simulate)
-"""One registration function per subcommand (``run`` and ``bench`` come later)."""
+def add_run(commands: Any) -> None:
+    """Register ``dmcd run`` (the daemon)."""
+    from dmcd.run_cli import add_run_parser
+
+    add_run_parser(commands)
+
+
+COMMANDS: tuple[Callable[[Any], None], ...] = (add_plan_parser, add_simulate, add_run)
+"""One registration function per subcommand (``bench`` comes later)."""
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -151,6 +151,34 @@ class SimulationConfig:
 
 
 @dataclass(frozen=True)
+class DaemonConfig:
+    """How ``dmcd run`` serves: socket, soft limits, real-time set-up (best effort)."""
+
+    socket_path: str = ""  # empty: $DMCD_SOCKET, else $XDG_RUNTIME_DIR/dmcd.sock, else /run/dmcd
+    soft_min_m: float = -1.0
+    soft_max_m: float = 1.0
+    start_position_m: float = 0.0  # the simulated cart's start (simulated drives only)
+    fifo_priority: int = 80  # 0: leave the scheduler alone
+    lock_memory: bool = True
+    settle_window_s: float = 0.05  # "settled": within the tolerance this long
+
+    def __post_init__(self) -> None:
+        for name in ("soft_min_m", "soft_max_m", "start_position_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v)):
+                raise ConfigError(f"{name} must be a finite position in m, got {v!r}")
+        if not self.soft_min_m < self.soft_max_m:
+            raise ConfigError(
+                f"soft_min_m ({self.soft_min_m}) must be below soft_max_m ({self.soft_max_m})"
+            )
+        if not 0 <= self.fifo_priority <= 99:
+            raise ConfigError(
+                f"fifo_priority must be in 0..99 (0 = off), got {self.fifo_priority!r}"
+            )
+        _positive("settle_window_s", self.settle_window_s, "s")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration; ``period_s`` is the control period."""
 
@@ -162,6 +190,7 @@ class Config:
     drives: DrivesConfig = field(default_factory=DrivesConfig)
     plant: CartParams = field(default_factory=CartParams)
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
+    daemon: DaemonConfig = field(default_factory=DaemonConfig)
 
     def __post_init__(self) -> None:
         p = self.period_s

@@ -112,6 +112,7 @@ class ControlLoop:
         self.x_ref = self.v_ref = self.a_ref = 0.0
         self.force_n = self.u_nm = self.tau_a_nm = self.tau_b_nm = self.preload_nm = 0.0
         self.initialised = False
+        self.offset_m = 0.0  # set_position: the coordinate the encoders' zero stands for
 
     # -- commands (between cycles) ---------------------------------------------------------
 
@@ -153,7 +154,7 @@ class ControlLoop:
             deflection = 0.0
         else:
             # a count stands for the interval [c, c+1): its centre is the unbiased position
-            x = (counts_a + counts_b + 1) * self.half_mpc
+            x = (counts_a + counts_b + 1) * self.half_mpc + self.offset_m
             deflection = self.compliance
         if not self.initialised:
             self.observer.reset(x)

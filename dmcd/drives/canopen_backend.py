@@ -126,6 +126,11 @@ class CanopenDrives:
         for d in self.drives:
             d.target = cia402.State.SWITCH_ON_DISABLED
 
+    def quick_stop(self) -> None:
+        """CiA 402 quick stop on both drives: the drives take the torque off themselves."""
+        for d in self.drives:
+            d.target = cia402.State.QUICK_STOP_ACTIVE
+
     def reset(self) -> None:
         """Clear the latched fault: fault-reset edges go out until the drives leave FAULT."""
         self.fault = None

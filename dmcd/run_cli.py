@@ -1,0 +1,36 @@
+"""``dmcd run``: the daemon (embedded default: two simulated EPOS3 drives, in real time)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+
+def add_run_parser(commands: Any) -> None:
+    p = commands.add_parser(
+        "run",
+        help="run the controller daemon (default: simulated drives on a virtual bus)",
+        description=(
+            "Run the real-time controller and its command socket (JSON-RPC 2.0, one request "
+            "per line). With no --config it runs the embedded default: two simulated EPOS3 "
+            "drives on a virtual CAN bus in this process, in real time."
+        ),
+    )
+    p.add_argument("--config", type=Path, metavar="FILE", help="YAML configuration file")
+    p.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+        help="override a configuration value by its dotted path (repeatable)",
+    )  # fmt: skip
+    p.add_argument("--socket", metavar="PATH", help="the command socket (default: see README)")
+    p.set_defaults(handler=run_daemon, command_parser=p)
+
+
+def run_daemon(args: argparse.Namespace) -> int:
+    from dmcd import logs
+    from dmcd.server.daemon import Daemon
+    from dmcd.simulate_cli import load_config
+
+    logs.configure()
+    config = load_config(args.config, args.overrides)
+    return Daemon(config, args.socket).run()

@@ -1,0 +1,367 @@
+"""``dmcd run``: the real-time cycle with the command socket, in one thread.
+
+Start-up: configure the drives over SDO and enable them → hold the measured position
+(the reference starts where the cart is: no jump at enable) → serve. Each cycle: wait
+for the absolute deadline, run the cycle (SYNC, feedback, core, torques), record its
+timing, then — in what is left of the period — service the socket, answer waiters and
+send telemetry. On SIGTERM or SIGINT: a move in progress completes (the planner cannot
+yet brake from a moving state), then the drives are disabled and stopped; exit 0.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import structlog
+
+from dmcd.drives import cia402
+from dmcd.runtime import rt
+from dmcd.runtime.backends import Backend, open_backend
+from dmcd.runtime.clock import CycleStats, RealTimeClock
+from dmcd.runtime.runner import COLUMNS, Runner
+from dmcd.runtime.simulate import build_loop
+from dmcd.runtime.telemetry import Telemetry
+from dmcd.schema import Config
+from dmcd.server import protocol
+from dmcd.server.protocol import Request, RpcError
+from dmcd.server.sdnotify import Notifier
+from dmcd.server.socket_server import DEFERRED, Client, SocketServer
+from dmcd.trajectory import Limits, plan
+
+log = structlog.get_logger("dmcd.daemon")
+
+SERVICE_MARGIN_NS = 150_000
+"""Socket work stops this long before the next deadline."""
+
+
+def default_socket_path() -> str:
+    """$DMCD_SOCKET, else $XDG_RUNTIME_DIR/dmcd.sock, else /run/dmcd/dmcd.sock."""
+    if os.environ.get("DMCD_SOCKET"):
+        return os.environ["DMCD_SOCKET"]
+    runtime = os.environ.get("XDG_RUNTIME_DIR")
+    return os.path.join(runtime, "dmcd.sock") if runtime else "/run/dmcd/dmcd.sock"
+
+
+@dataclass
+class Waiter:
+    client: Client
+    id: Any
+    until: str
+    deadline_s: float
+
+
+class Daemon:
+    """One cart: backend, core, runner, clock and socket."""
+
+    def __init__(self, config: Config, socket_path: str | None = None) -> None:
+        if config.drives.bus == "direct":
+            from dmcd.errors import ConfigError
+
+            raise ConfigError("dmcd run needs drives on a CAN bus: drives.bus is direct")
+        self.config = config
+        self.period = config.period_s
+        self.socket_path = socket_path or config.daemon.socket_path or default_socket_path()
+        self.stop_requested = False
+        self.t_s = 0.0
+        self.waiters: list[Waiter] = []
+        self.settled_since: float | None = None
+        self.stats = CycleStats()
+        self.stats_cache: dict[str, Any] = {}
+        self.stats_cache_t = -math.inf
+        self.last_jitter_ns = 0
+
+    # -- life cycle -----------------------------------------------------------------------
+
+    def run(self) -> int:
+        cfg = self.config
+        log.info("configuring drives", bus=cfg.drives.bus, nodes=list(cfg.drives.node_ids))
+        self.backend: Backend = open_backend(cfg, cfg.daemon.start_position_m)
+        try:
+            return self._serve()
+        finally:
+            self.backend.close()
+            log.info("drives disabled, NMT stopped")
+
+    def _serve(self) -> int:
+        cfg = self.config
+        assert self.backend.bus is not None
+        self.bus = self.backend.bus
+        self.loop = build_loop(cfg)
+        cart = self.backend.cart
+
+        def truth() -> tuple[float, float, float, float]:
+            g_a, g_b = cart.gaps_m()
+            return (cart.x_m, cart.v_m_s, g_a, g_b)
+
+        self.ring = Telemetry(COLUMNS, max(1, round(10.0 / self.period)))
+        self.runner = Runner(self.loop, self.backend.drives, self.period, self.ring, truth)
+        self.server = SocketServer(self.socket_path, self.dispatch)
+        self.clock = RealTimeClock(self.period)
+        notify = Notifier()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self._on_signal)
+        report = rt.apply(cfg.daemon.fifo_priority or None, cfg.daemon.lock_memory, True)
+        for warning in report.warnings:
+            log.warning("real-time set-up", detail=warning)
+        log.info("serving", socket=self.socket_path, rt=report.as_dict())
+        notify.ready("holding")
+        try:
+            self._cycle_forever(notify)
+        finally:
+            self.server.close()
+            rt.thaw_gc()
+            notify.stopping()
+        return 0
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        self.stop_requested = True
+
+    def _cycle_forever(self, notify: Notifier) -> None:
+        clock = self.clock
+        clock.start()
+        watchdog = notify.watchdog_interval_s
+        next_watchdog = 0.0
+        while True:
+            timing = clock.wait_next()
+            t = timing.k * self.period
+            self.t_s = t
+            self.last_jitter_ns = timing.jitter_ns
+            started = time.monotonic_ns()
+            self.runner.cycle(t)
+            self.stats.record(timing.jitter_ns, time.monotonic_ns() - started, timing.skipped)
+            self._after_cycle(t)
+            self.server.service(clock.next_deadline_ns() - SERVICE_MARGIN_NS)
+            if watchdog and t >= next_watchdog and self.runner.fault is None:
+                notify.watchdog()
+                next_watchdog = t + watchdog / 2.0
+            if self.stop_requested and not self.moving:
+                return
+
+    # -- state ----------------------------------------------------------------------------
+
+    @property
+    def moving(self) -> bool:
+        return self.loop.reference is not None and self.t_s < self.loop.ref_end_s
+
+    @property
+    def state(self) -> str:
+        if self.runner.fault is not None or self.bus.fault is not None:
+            return "faulted"
+        states = {d.state for d in self.bus.drives}
+        if states == {cia402.State.OPERATION_ENABLED}:
+            return "moving" if self.moving else "holding"
+        if cia402.State.QUICK_STOP_ACTIVE in states:
+            return "quickstop"
+        return "disabled"
+
+    def _settled(self) -> bool:
+        loop = self.loop
+        if self.moving or not loop.has_target:
+            return False
+        tol = self.config.simulation.settle_tolerance_m
+        return abs(loop.x_meas - loop.target_m) <= tol and abs(loop.v_hat) < 1e-3
+
+    def _after_cycle(self, t: float) -> None:
+        if self._settled():
+            if self.settled_since is None:
+                self.settled_since = t
+        else:
+            self.settled_since = None
+        if self.waiters:
+            self._check_waiters(t)
+        now = time.monotonic_ns()
+        for client in self.server.clients:
+            sub = client.subscription
+            if sub is not None and now >= client.next_notify_ns:
+                client.next_notify_ns = now + int(1e9 / sub["rate_hz"])
+                client.send(protocol.notification("telemetry", self._fields(sub["fields"])))
+
+    def _check_waiters(self, t: float) -> None:
+        window = self.config.daemon.settle_window_s
+        done = []
+        for w in self.waiters:
+            if w.client not in self.server.clients:
+                done.append(w)
+                continue
+            ok = not self.moving if w.until == "idle" else (
+                self.settled_since is not None and t - self.settled_since >= window
+            )  # fmt: skip
+            if ok:
+                w.client.send(protocol.response(w.id, self._status()))
+                done.append(w)
+            elif t >= w.deadline_s:
+                w.client.send(protocol.error_response(
+                    w.id, RpcError(protocol.TIMEOUT, f"not {w.until} within the timeout")
+                ))  # fmt: skip
+                done.append(w)
+        for w in done:
+            self.waiters.remove(w)
+
+    # -- the methods ----------------------------------------------------------------------
+
+    def dispatch(self, client: Client, request: Request) -> Any:
+        params = protocol.validate(request.method, request.params)
+        handler = getattr(self, "_rpc_" + request.method)
+        if request.method == "wait":
+            return handler(client, request, params)
+        if request.method in ("subscribe", "unsubscribe"):
+            return handler(client, params)
+        return handler(params)
+
+    def _require_enabled(self) -> None:
+        state = self.state
+        if state == "faulted":
+            raise RpcError(protocol.FAULTED, f"faulted: {self._fault()}; send reset first")
+        if state not in ("holding", "moving"):
+            raise RpcError(protocol.NOT_ENABLED, f"drives are {state}; send enable first")
+
+    def _fault(self) -> str | None:
+        return self.runner.fault or self.bus.fault
+
+    def _rpc_move(self, p: dict[str, Any]) -> Any:
+        self._require_enabled()
+        if self.moving:
+            raise RpcError(
+                protocol.BUSY, "a move is running; wait for it (retargeting comes later)"
+            )
+        d = self.config.daemon
+        x1 = p["position"]
+        if not d.soft_min_m <= x1 <= d.soft_max_m:
+            raise RpcError(
+                protocol.OUTSIDE_LIMITS,
+                f"position {x1} m is outside the soft limits [{d.soft_min_m}, {d.soft_max_m}] m",
+            )
+        m = self.config.move
+        limits = Limits(
+            vmax=p["vmax"] or m.vmax, amax=p["amax"] or m.amax,
+            jmax=p["jmax"] or m.jmax, smax=p["smax"] or m.smax,
+        )  # fmt: skip
+        x0 = self.loop.target_m
+        try:
+            traj = plan(x0, x1, limits, m.profile)
+        except ValueError as exc:
+            raise RpcError(protocol.INVALID_PARAMS, str(exc)) from exc
+        t0 = self.t_s + self.period
+        self.loop.follow(traj, t0, traj.duration, x1)
+        return {"from": x0, "to": x1, "duration": traj.duration, "start": t0}
+
+    def _rpc_stop(self, p: dict[str, Any]) -> Any:
+        if self.moving:
+            raise RpcError(
+                protocol.BUSY,
+                "cutting a move short needs re-planning from a moving state (a later issue); "
+                "quickstop stops at once",
+            )
+        return {"state": self.state}
+
+    def _rpc_quickstop(self, p: dict[str, Any]) -> Any:
+        self.bus.quick_stop()
+        self.loop.hold(self.loop.x_meas)
+        return {"state": "quickstop"}
+
+    def _rpc_enable(self, p: dict[str, Any]) -> Any:
+        if self._fault() is not None:
+            raise RpcError(protocol.FAULTED, f"faulted: {self._fault()}; send reset first")
+        self._hold_here()
+        self.bus.enable()
+        return {"state": "enabling"}
+
+    def _rpc_disable(self, p: dict[str, Any]) -> Any:
+        self.bus.disable()
+        self._hold_here()
+        return {"state": "disabling"}
+
+    def _rpc_reset(self, p: dict[str, Any]) -> Any:
+        self.bus.reset()
+        self.runner.fault = None
+        self.runner.missed_in_row = 0
+        self._hold_here()
+        return {"state": "disabled"}
+
+    def _rpc_set_position(self, p: dict[str, Any]) -> Any:
+        if self.moving:
+            raise RpcError(protocol.BUSY, "set_position while moving")
+        loop = self.loop
+        loop.offset_m += p["position"] - loop.x_meas
+        loop.initialised = False  # the observer restarts at the new coordinate
+        loop.hold(p["position"])
+        loop.cascade.reset()
+        return {"position": p["position"]}
+
+    def _rpc_status(self, p: dict[str, Any]) -> Any:
+        return self._status()
+
+    def _rpc_subscribe(self, client: Client, p: dict[str, Any]) -> Any:
+        client.subscription = {"fields": p["fields"], "rate_hz": p["rate_hz"]}
+        client.next_notify_ns = 0
+        return {"fields": list(p["fields"]), "rate_hz": p["rate_hz"]}
+
+    def _rpc_unsubscribe(self, client: Client, p: dict[str, Any]) -> Any:
+        client.subscription = None
+        return {}
+
+    def _rpc_wait(self, client: Client, request: Request, p: dict[str, Any]) -> Any:
+        self.waiters.append(Waiter(client, request.id, p["until"], self.t_s + p["timeout"]))
+        return DEFERRED
+
+    def _hold_here(self) -> None:
+        loop = self.loop
+        loop.hold(loop.x_meas)
+        loop.cascade.reset()
+
+    # -- reports --------------------------------------------------------------------------
+
+    def _status(self) -> dict[str, Any]:
+        loop = self.loop
+        if self.t_s - self.stats_cache_t > 0.5:  # percentiles cost ~1 ms: not every call
+            self.stats_cache = self.stats.summary()
+            self.stats_cache_t = self.t_s
+        cart = self.backend.cart
+        status: dict[str, Any] = _finite({
+            "state": self.state,
+            "t": self.t_s,
+            "position": loop.x_meas,
+            "velocity": loop.v_hat,
+            "reference": loop.x_ref,
+            "target": loop.target_m if loop.has_target else None,
+            "moving": self.moving,
+            "settled": self.settled_since is not None,
+            "fault": self._fault(),
+            "true_position": cart.x_m,  # the simulated plant's truth
+            "drives": [
+                {"node": d.node_id, "state": cia402.State(d.state).name,
+                 "statusword": d.statusword, "nmt": d.nmt_state,
+                 "last_emcy": d.emcy[-1][1] if d.emcy else None}
+                for d in self.bus.drives
+            ],
+            "bus_anomalies": {k: v for k, v in self.bus.anomalies.items() if v},
+            "cycle": self.stats_cache,
+        })  # fmt: skip
+        return status
+
+    def _fields(self, fields: tuple[str, ...]) -> dict[str, Any]:
+        loop = self.loop
+        values = {
+            "t": self.t_s, "x": loop.x_meas, "v": loop.v_hat, "x_ref": loop.x_ref,
+            "v_ref": loop.v_ref, "a_ref": loop.a_ref, "u": loop.u_nm, "tau_a": loop.tau_a_nm,
+            "tau_b": loop.tau_b_nm, "preload": loop.preload_nm, "zone": loop.zone,
+            "state": self.state, "jitter_us": self.last_jitter_ns / 1e3,
+        }  # fmt: skip
+        out: dict[str, Any] = _finite({f: values.get(f) for f in fields})
+        return out
+
+
+def _finite(obj: Any) -> Any:
+    """JSON-safe: a non-finite float becomes None (JSON has no NaN)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    return obj

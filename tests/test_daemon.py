@@ -1,0 +1,150 @@
+"""Hardware-in-loop: ``dmcd run`` as a real subprocess, driven over its real Unix socket.
+
+The daemon runs the embedded default (two simulated EPOS3 drives on a virtual bus, in
+real time); these are the few tests that wait on the wall clock, each bounded.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+TOLERANCE_M = 3e-6  # simulation.settle_tolerance_m
+
+
+class Rpc:
+    """A minimal JSON-RPC client over the daemon's socket (newline-delimited)."""
+
+    def __init__(self, path: Path, timeout_s: float = 10.0) -> None:
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.sock.settimeout(timeout_s)
+        self.sock.connect(str(path))
+        self.file = self.sock.makefile("rwb")
+        self.next_id = 0
+
+    def send_raw(self, data: bytes) -> None:
+        self.file.write(data)
+        self.file.flush()
+
+    def read(self) -> dict[str, Any]:
+        line = self.file.readline()
+        assert line, "the daemon closed the connection"
+        doc = json.loads(line)
+        assert isinstance(doc, dict)
+        return doc
+
+    def call(self, method: str, **params: Any) -> dict[str, Any]:
+        self.next_id += 1
+        self.send_raw(json.dumps({"jsonrpc": "2.0", "id": self.next_id, "method": method,
+                                  "params": params}).encode() + b"\n")  # fmt: skip
+        while True:
+            doc = self.read()
+            if doc.get("id") == self.next_id:
+                return doc
+
+    def close(self) -> None:
+        self.file.close()
+        self.sock.close()
+
+
+@pytest.fixture
+def daemon(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], Path]]:
+    path = tmp_path / "dmcd.sock"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dmcd.cli", "run", "--socket", str(path)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 30.0
+        while not path.exists():
+            assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
+            assert time.monotonic() < deadline, "the daemon did not open its socket in 30 s"
+            time.sleep(0.05)
+        yield proc, path
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=10)
+        for stream in (proc.stdout, proc.stderr):
+            if stream is not None:
+                stream.close()
+
+
+def test_move_settles_then_sigterm_disables_and_exits_0(
+    daemon: tuple[subprocess.Popen[bytes], Path],
+) -> None:
+    proc, path = daemon
+    rpc = Rpc(path)
+    try:
+        status = rpc.call("status")["result"]
+        assert status["state"] == "holding"
+        assert [d["state"] for d in status["drives"]] == ["OPERATION_ENABLED"] * 2
+        start = status["position"]
+        move = rpc.call("move", position=0.05)["result"]
+        assert move["to"] == 0.05 and move["from"] == pytest.approx(start, abs=1e-5)
+        assert 4.0 < move["duration"] < 4.5  # the Figure 3 limits over 5 cm
+        assert rpc.call("move", position=0.02)["error"]["code"] == -32002  # busy
+        rpc.sock.settimeout(40.0)
+        settled = rpc.call("wait", until="settled", timeout=30)
+        assert "result" in settled, settled
+        status = rpc.call("status")["result"]
+        assert status["state"] == "holding" and status["settled"]
+        assert abs(status["true_position"] - 0.05) <= TOLERANCE_M
+        assert abs(status["position"] - 0.05) <= TOLERANCE_M
+        assert status["cycle"]["cycles"] > 4000
+    finally:
+        rpc.close()
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=15) == 0
+    err = proc.stderr.read().decode() if proc.stderr else ""
+    assert "drives disabled, NMT stopped" in err
+    assert not path.exists()  # the socket is removed on the way out
+
+
+def test_errors_over_the_socket_and_a_subscriber_next_to_a_commander(
+    daemon: tuple[subprocess.Popen[bytes], Path],
+) -> None:
+    _, path = daemon
+    commander, watcher = Rpc(path), Rpc(path)
+    try:
+        sub = watcher.call("subscribe", fields=["t", "x", "state"], rate_hz=100)
+        assert sub["result"]["rate_hz"] == 100
+        commander.send_raw(b'{"jsonrpc": "2.0", "id": 6, "method": "move", "params": '
+                           b'{"position": 1e400}}\n')  # fmt: skip
+        huge = commander.read()
+        assert huge["id"] == 6 and huge["error"]["code"] == -32602
+        commander.send_raw(b'{"jsonrpc": "2.0", "id": 7, "method": "move", "params": '
+                           b'{"position": NaN}}\n')  # fmt: skip
+        assert commander.read()["error"]["code"] == -32700
+        assert commander.call("fly")["error"]["code"] == -32601
+        err = commander.call("move", position=5.0)["error"]
+        assert err["code"] == -32001 and "soft limits" in err["message"]
+        assert "result" in commander.call("move", position=0.001)
+        notes = []
+        while len(notes) < 50:
+            doc = watcher.read()
+            if doc.get("method") == "telemetry":
+                notes.append(doc["params"])
+        ts = [n["t"] for n in notes]
+        assert all(b > a for a, b in itertools.pairwise(ts))  # live, in order
+        assert 0.005 < (ts[-1] - ts[0]) / (len(ts) - 1) < 0.03  # about 100 Hz
+        assert commander.call("status")["result"]["state"] in ("moving", "holding")
+        # an oversized line: one error, then the connection is closed
+        commander.send_raw(b"x" * (70 * 1024) + b"\n")
+        assert commander.read()["error"]["code"] == -32600
+        assert commander.file.readline() == b""
+    finally:
+        commander.close()
+        watcher.close()
