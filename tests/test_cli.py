@@ -174,15 +174,15 @@ def test_version_and_missing_command(capsys: pytest.CaptureFixture[str]) -> None
     assert status == 2 and "COMMAND" in err
 
 
-def test_dmcctl_refuses_every_command(capsys: pytest.CaptureFixture[str]) -> None:
+def test_dmcctl_version_help_and_missing_command(capsys: pytest.CaptureFixture[str]) -> None:
+    # dmcctl itself is tested in test_ctl.py (against a fake daemon).
     assert ctl.main(["--version"]) == 0
     assert capsys.readouterr().out.strip() == f"dmcctl {dmcd.__version__}"
     assert ctl.main(["--help"]) == 0
-    assert "NOT FUNCTIONAL" in capsys.readouterr().out
-    for argv in ([], ["status"], ["move", "--to", "0.1"]):
-        assert ctl.main(argv) == 2
-        captured = capsys.readouterr()
-        assert captured.out == "" and "not available" in captured.err
+    assert "dmcd daemon's control socket" in capsys.readouterr().out
+    assert ctl.main([]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and "COMMAND" in captured.err
 
 
 def python_m_dmcd(*argv: str) -> subprocess.CompletedProcess[str]:

@@ -136,6 +136,8 @@ class Daemon:
             self.stats.record(timing.jitter_ns, time.monotonic_ns() - started, timing.skipped)
             self._after_cycle(t)
             self.server.service(clock.next_deadline_ns() - SERVICE_MARGIN_NS)
+            if timing.k % 1000 == 0 and clock.next_deadline_ns() - time.monotonic_ns() > 400_000:
+                rt.collect_young()  # the GC is off in the cycle: young garbage goes here
             if watchdog and t >= next_watchdog and self.runner.fault is None:
                 notify.watchdog()
                 next_watchdog = t + watchdog / 2.0

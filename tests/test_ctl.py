@@ -1,0 +1,877 @@
+"""``dmcctl`` against a fake daemon: a real Unix socket served by a thread with scripted answers.
+
+The fake checks every request line it receives with the protocol module (envelope and
+params, exactly as the daemon will) and answers invalid ones the way the daemon does, so a
+test passes only if dmcctl sends requests the daemon accepts. Every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+import dmcd
+from dmcd import ctl, ctl_commands
+from dmcd.server import protocol
+from dmcd.server.protocol import LineBuffer, LineTooLong, Request, RpcError
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+REPO = Path(dmcd.__file__).resolve().parent.parent
+POLL = 0.01
+
+
+@dataclass
+class Reply:
+    """How the fake answers one request."""
+
+    result: Any = field(default_factory=dict)
+    error: tuple[int, str] | None = None
+    silent: bool = False
+    """Never answer."""
+    close: bool = False
+    """Close the connection instead of answering."""
+    raw: bytes | None = None
+    """Send these bytes instead of an answer."""
+    delay: float = 0.0
+    before: Sequence[Mapping[str, Any]] = ()
+    """Telemetry notifications sent before the answer."""
+    stream: Sequence[Mapping[str, Any]] = ()
+    """Telemetry notifications sent after the answer, ``interval`` s apart (0: at once)."""
+    interval: float = 0.0
+
+
+Script = Reply | Callable[[Mapping[str, Any]], Reply]
+
+
+class FakeServer:
+    """A scripted JSON-RPC daemon on ``path``, one connection at a time, in a thread."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = str(path)
+        self.replies: dict[str, Script] = {}
+        self.greeting = b""
+        self.received: list[dict[str, Any]] = []
+        self.problems: list[str] = []
+        self._stop = threading.Event()
+        self.listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.listener.bind(self.path)
+        self.listener.listen(4)
+        self.listener.settimeout(POLL)
+        self.thread = threading.Thread(target=self._serve, name="fake-dmcd", daemon=True)
+        self.thread.start()
+
+    @property
+    def calls(self) -> list[tuple[str, dict[str, Any]]]:
+        return [(r["method"], r.get("params", {})) for r in self.received]
+
+    @property
+    def methods(self) -> list[str]:
+        return [method for method, _ in self.calls]
+
+    def close(self) -> None:
+        self._stop.set()
+        self.listener.close()
+        self.thread.join(timeout=5.0)
+        assert not self.thread.is_alive(), "the fake server did not stop"
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self.listener.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            with conn, contextlib.suppress(OSError):  # OSError: the client went away
+                self._talk(conn)
+
+    @staticmethod
+    def _send(conn: socket.socket, data: bytes) -> None:
+        conn.settimeout(2.0)
+        try:
+            conn.sendall(data)
+        finally:
+            conn.settimeout(POLL)
+
+    def _talk(self, conn: socket.socket) -> None:
+        conn.settimeout(POLL)
+        if self.greeting:
+            self._send(conn, self.greeting)
+        lines = LineBuffer()
+        stream: deque[Mapping[str, Any]] = deque()
+        interval = 0.0
+        next_at = 0.0
+        while not self._stop.is_set():
+            while stream and time.monotonic() >= next_at:
+                self._send(conn, protocol.notification("telemetry", stream.popleft()))
+                next_at = time.monotonic() + interval
+                if interval:
+                    break
+            try:
+                data = conn.recv(65536)
+            except TimeoutError:
+                continue
+            if not data:
+                return
+            for line in lines.feed(data):
+                assert not isinstance(line, LineTooLong)
+                reply = self._answer(conn, line)
+                if reply is None:
+                    continue
+                if reply.close:
+                    return
+                stream.extend(reply.stream)
+                interval = reply.interval
+                next_at = time.monotonic()
+
+    def _answer(self, conn: socket.socket, line: bytes) -> Reply | None:
+        self.received.append(json.loads(line))
+        parsed = protocol.parse_line(line)
+        if not isinstance(parsed, Request) or parsed.is_notification:
+            self.problems.append(f"not a request with an id: {line!r}")
+            if isinstance(parsed, protocol.ErrorResponse):
+                self._send(conn, parsed.to_bytes())
+            return None
+        try:
+            protocol.validate(parsed.method, parsed.params)
+        except RpcError as exc:
+            self._send(conn, protocol.error_response(parsed.id, exc))
+            return None
+        script = self.replies.get(parsed.method, Reply())
+        reply = script if isinstance(script, Reply) else script(parsed.params)
+        if reply.delay:
+            self._stop.wait(reply.delay)
+        for params in reply.before:
+            self._send(conn, protocol.notification("telemetry", params))
+        if reply.close or reply.silent:
+            return reply
+        if reply.raw is not None:
+            self._send(conn, reply.raw)
+        elif reply.error is not None:
+            self._send(conn, protocol.error_response(parsed.id, RpcError(*reply.error)))
+        else:
+            self._send(conn, protocol.response(parsed.id, reply.result))
+        return reply
+
+
+@pytest.fixture
+def server(tmp_path: Path) -> Iterator[FakeServer]:
+    fake = FakeServer(tmp_path / "dmcd.sock")
+    try:
+        yield fake
+    finally:
+        fake.close()
+    assert fake.problems == []
+
+
+@pytest.fixture(autouse=True)
+def _no_socket_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv(ctl.SOCKET_ENV, raising=False)
+
+
+def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    """Run ``dmcctl ARGV`` in-process; return (status, stdout, stderr)."""
+    status = ctl.main(list(argv))
+    out, err = capsys.readouterr()
+    return status, out, err
+
+
+def at(server: FakeServer, capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    """Run ``dmcctl --socket FAKE ARGV``."""
+    return run(capsys, "--socket", server.path, *argv)
+
+
+def telemetry(n: int, t0: float = 0.0, dt: float = 0.1, **extra: Any) -> list[dict[str, Any]]:
+    return [
+        {"t": round(t0 + i * dt, 9), "x": 0.01 + 1e-6 * i, "v": 1e-3, **extra} for i in range(n)
+    ]
+
+
+# -- the socket path ------------------------------------------------------------------------
+
+
+def test_default_socket() -> None:
+    assert ctl.DEFAULT_SOCKET == "/run/dmcd/dmcd.sock"
+    assert ctl.default_socket({"XDG_RUNTIME_DIR": "/run/user/1000"}) == "/run/user/1000/dmcd.sock"
+    for env in ({}, {"XDG_RUNTIME_DIR": ""}, {"XDG_RUNTIME_DIR": "relative/dir"}):
+        assert ctl.default_socket(env) == ctl.DEFAULT_SOCKET
+    assert ctl.default_socket({ctl.SOCKET_ENV: "/elsewhere.sock"}) == ctl.DEFAULT_SOCKET
+
+
+def test_resolve_socket_order(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    env = {"XDG_RUNTIME_DIR": str(tmp_path), ctl.SOCKET_ENV: "/from/env.sock"}
+    assert ctl.resolve_socket("/from/option.sock", env) == "/from/option.sock"
+    assert ctl.resolve_socket(None, env) == "/from/env.sock"
+    del env[ctl.SOCKET_ENV]
+    assert ctl.resolve_socket(None, env) == str(tmp_path / "dmcd.sock")
+    # No socket in the session's runtime directory, but the system service's exists.
+    system = tmp_path / "system.sock"
+    system.touch()
+    monkeypatch.setattr(ctl, "DEFAULT_SOCKET", str(system))
+    assert ctl.resolve_socket(None, env) == str(system)
+
+
+def test_dmcd_socket_env_and_option(
+    server: FakeServer, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv(ctl.SOCKET_ENV, server.path)
+    assert run(capsys, "enable")[:2] == (0, "enable: ok\n")
+    monkeypatch.setenv(ctl.SOCKET_ENV, server.path + ".missing")
+    assert run(capsys, "--socket", server.path, "disable")[:2] == (0, "disable: ok\n")
+    assert server.methods == ["enable", "disable"]
+
+
+def test_common_options_go_before_or_after_the_command(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    server.replies["status"] = Reply({"state": "holding"})
+    for argv in (
+        ["--json", "--socket", server.path, "status"],
+        ["status", "--json", "--socket", server.path, "--timeout", "2"],
+        ["--socket", "/nowhere.sock", "status", "--socket", server.path, "--json"],
+    ):
+        status, out, err = run(capsys, *argv)
+        assert status == 0, err
+        assert json.loads(out) == {"state": "holding"}
+
+
+# -- commands and their requests ------------------------------------------------------------
+
+
+def test_move_prints_the_planned_duration(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    server.replies["move"] = Reply({"duration": 1.3998542046})
+    status, out, err = at(server, capsys, "move", "0.05")
+    assert (status, err) == (0, "")
+    assert out == "move to 50.000 mm planned: 1.399854 s\n"
+    assert server.calls == [("move", {"position": 0.05})]
+    assert server.received[0]["jsonrpc"] == "2.0" and isinstance(server.received[0]["id"], int)
+
+
+def test_move_sends_its_limits_and_json(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    server.replies["move"] = Reply({"duration": 2.5, "profile": "optimal"})
+    argv = ("--vmax", "0.04", "--amax", "0.02", "--jmax", "0.03", "--smax", "0.1", "--json")
+    status, out, _ = at(server, capsys, "move", "0.1", *argv)
+    assert status == 0
+    assert json.loads(out) == {"duration": 2.5, "profile": "optimal"}
+    limits = {"vmax": 0.04, "amax": 0.02, "jmax": 0.03, "smax": 0.1}
+    assert server.calls == [("move", {"position": 0.1, **limits})]
+
+
+@pytest.mark.parametrize("text", ["-0.05", "-5e-2", "-.05"])
+def test_move_to_a_negative_position(
+    server: FakeServer, capsys: pytest.CaptureFixture[str], text: str
+) -> None:
+    assert at(server, capsys, "move", text)[0] == 0
+    assert server.calls == [("move", {"position": -0.05})]
+
+
+def test_move_wait_waits_until_idle_then_prints_the_status_line(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    server.replies["move"] = Reply({"duration": 1.25})
+    server.replies["wait"] = Reply({"state": "idle"})
+    server.replies["status"] = Reply(
+        {"state": "holding", "position": 0.0500004, "velocity": 0.0, "target": 0.05, "faults": []}
+    )
+    status, out, err = at(server, capsys, "move", "0.05", "--wait")
+    assert status == 0, err
+    assert out.splitlines() == [
+        "move to 50.000 mm planned: 1.250000 s",
+        "holding  position 50.000 mm  target 50.000 mm  velocity 0.000 mm/s  faults none",
+    ]
+    assert server.methods == ["move", "wait", "status"]
+    assert server.calls[1] == ("wait", {"until": "idle", "timeout": 1.25 + ctl.WAIT_SLACK})
+
+
+def test_move_settle_implies_wait_and_json_has_all_three(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    server.replies["move"] = Reply({"duration": 1.0})
+    server.replies["wait"] = Reply({"state": "settled", "waited": 1.4})
+    server.replies["status"] = Reply({"state": "holding", "position": 0.05})
+    status, out, _ = at(server, capsys, "move", "0.05", "--settle", "--wait-timeout", "3", "--json")
+    assert status == 0
+    assert json.loads(out) == {
+        "move": {"duration": 1.0},
+        "wait": {"state": "settled", "waited": 1.4},
+        "status": {"state": "holding", "position": 0.05},
+    }
+    assert server.calls[1] == ("wait", {"until": "settled", "timeout": 3.0})
+
+
+def test_wait_gets_its_own_timeout_plus_the_margin(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    server.replies["wait"] = Reply({"state": "idle"}, delay=0.4)
+    server.replies["status"] = Reply({"state": "holding"})
+    status, out, err = at(server, capsys, "--timeout", "0.1", "wait", "--wait-timeout", "1")
+    assert status == 0, err
+    assert out == "holding\n"
+    assert server.calls[0] == ("wait", {"until": "idle", "timeout": 1.0})
+
+
+def test_wait_timeout_from_the_daemon_is_an_error(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    server.replies["wait"] = Reply(error=(protocol.TIMEOUT, "still moving after 2 s"))
+    status, out, err = at(server, capsys, "wait", "--settle", "--wait-timeout", "2")
+    assert (status, out) == (1, "")
+    assert err == f"dmcctl: error: still moving after 2 s (code {protocol.TIMEOUT})\n"
+
+
+@pytest.mark.parametrize("command", ["stop", "quickstop", "enable", "disable", "reset"])
+def test_commands_without_parameters(
+    server: FakeServer, capsys: pytest.CaptureFixture[str], command: str
+) -> None:
+    assert at(server, capsys, command) == (0, f"{command}: ok\n", "")
+    assert server.calls == [(command, {})]
+    assert "params" not in server.received[0]
+
+
+def test_stop_shows_what_the_daemon_answers(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    server.replies["stop"] = Reply({"duration": 0.42, "position": 0.031})
+    assert at(server, capsys, "stop")[1] == "stop: duration 0.420000 s  position 31.000 mm\n"
+    assert json.loads(at(server, capsys, "stop", "--json")[1]) == {
+        "duration": 0.42,
+        "position": 0.031,
+    }
+
+
+def test_set_position(server: FakeServer, capsys: pytest.CaptureFixture[str]) -> None:
+    assert at(server, capsys, "set-position", "0.1") == (0, "set-position 100.000 mm: ok\n", "")
+    assert at(server, capsys, "set-position", "-2.5e-3")[0] == 0
+    assert server.calls == [
+        ("set_position", {"position": 0.1}),
+        ("set_position", {"position": -0.0025}),
+    ]
+
+
+STATUS = {
+    "state": "holding",
+    "mystery": "forty-two",
+    "velocity": -0.0001,
+    "position": 0.0123456,
+    "target": 0.0123,
+    "reference": {"x": 0.0123, "v": 0.0, "a": 0.0},
+    "faults": [],
+    "drives": {
+        "a": {"node": 1, "state": "operation enabled", "fault": None, "statusword": 567},
+        "b": {"node": 2, "state": "operation enabled", "fault": None},
+    },
+    "cycle": {"period_us": 1000, "jitter_us": {"p50": 3.25, "p99": 41.5}, "overruns": 0},
+    "history": [{"code": "0x8611"}],
+    "enabled": True,
+}
+
+
+def test_status_for_people(server: FakeServer, capsys: pytest.CaptureFixture[str]) -> None:
+    server.replies["status"] = Reply(STATUS)
+    status, out, err = at(server, capsys, "status")
+    assert (status, err) == (0, "")
+    lines = out.splitlines()
+    assert lines[0].split() == ["state", "holding"]
+    assert lines[1].split() == ["position", "12.346", "mm"]  # µm resolution
+    assert lines[2].split() == ["velocity", "-0.100", "mm/s"]
+    assert lines[3].split() == ["target", "12.300", "mm"]
+    text = "\n".join(lines)
+    assert "\nreference\n  x  12.300 mm\n  v  0.000 mm/s\n  a  0.000 mm/s²\n" in text
+    assert any(line.split() == ["faults", "none"] for line in lines)
+    assert (
+        "\ndrives\n  a\n    node        1\n    state       operation enabled\n"
+        "    fault       none\n    statusword  0x0237\n  b\n    node   2\n"
+    ) in text
+    assert "  jitter_us\n    p50  3.25\n    p99  41.5\n" in text
+    assert any(line.split() == ["period_us", "1000.0", "µs"] for line in lines)
+    assert any(line.split() == ["mystery", "forty-two"] for line in lines)  # unknown keys too
+    assert "history\n  [0]\n    code  0x8611" in text
+    assert any(line.split() == ["enabled", "yes"] for line in lines)
+
+
+def test_status_json_is_the_raw_result(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    server.replies["status"] = Reply(STATUS)
+    status, out, _ = at(server, capsys, "status", "--json")
+    assert status == 0
+    assert out.count("\n") == 1
+    assert json.loads(out) == STATUS
+
+
+def test_call_sends_any_method(server: FakeServer, capsys: pytest.CaptureFixture[str]) -> None:
+    server.replies["track"] = Reply({"started": True})
+    params = {"signal": "position", "function": "sine", "params": {"amplitude": 0.01}}
+    status, out, _ = at(server, capsys, "call", "track", json.dumps(params))
+    assert (status, json.loads(out)) == (0, {"started": True})
+    assert server.calls == [("track", params)]
+
+
+# -- errors ---------------------------------------------------------------------------------
+
+
+def test_an_error_answer_exits_1_with_its_message(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    server.replies["move"] = Reply(error=(protocol.BUSY, "busy: a move is running"))
+    status, out, err = at(server, capsys, "move", "0.05", "--wait")
+    assert (status, out) == (1, "")
+    assert err == f"dmcctl: error: busy: a move is running (code {protocol.BUSY})\n"
+    assert server.methods == ["move"]
+
+
+def test_the_daemons_invalid_params_message_is_shown(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    status, out, err = at(server, capsys, "call", "move", '{"position": 5000}')
+    assert (status, out) == (1, "")
+    assert "params.position must be a number in [-1000, 1000] m, got 5000" in err
+    assert err.rstrip().endswith(f"(code {protocol.INVALID_PARAMS})")
+    status, _, err = at(server, capsys, "call", "teleport")
+    assert status == 1 and f"(code {protocol.METHOD_NOT_FOUND})" in err
+
+
+def test_an_error_without_id_is_the_answer(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    server.greeting = protocol.error_response(
+        None, RpcError(protocol.OVERLOADED, "too many clients (64)")
+    )
+    status, _, err = at(server, capsys, "status")
+    assert status == 1
+    assert err == f"dmcctl: error: too many clients (64) (code {protocol.OVERLOADED})\n"
+
+
+def test_no_socket_exits_3_naming_the_path(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    path = tmp_path / "none.sock"
+    status, out, err = run(capsys, "--socket", str(path), "status")
+    assert (status, out) == (3, "")
+    assert str(path) in err and "is dmcd running?" in err and "No such file" in err
+
+
+def test_a_dead_socket_exits_3(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    path = tmp_path / "dead.sock"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.bind(str(path))  # bound, never listening: what a crashed daemon leaves behind
+    status, _, err = run(capsys, "--socket", str(path), "enable")
+    assert status == 3
+    assert str(path) in err and "refused" in err.lower()
+
+
+def test_no_default_socket_names_both_paths(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    monkeypatch.setattr(ctl, "DEFAULT_SOCKET", str(tmp_path / "system" / "dmcd.sock"))
+    status, _, err = run(capsys, "status")
+    assert status == 3
+    assert str(tmp_path / "dmcd.sock") in err and str(tmp_path / "system" / "dmcd.sock") in err
+
+
+def test_a_missing_session_socket_falls_back_to_the_system_one(
+    server: FakeServer,
+    capsys: pytest.CaptureFixture[str],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    session = tmp_path / "session"
+    session.mkdir()
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(session))
+    monkeypatch.setattr(ctl, "DEFAULT_SOCKET", server.path)
+    assert run(capsys, "enable")[:2] == (0, "enable: ok\n")
+    # A stale session socket is reported, never silently replaced by the system daemon.
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.bind(str(session / "dmcd.sock"))
+    status, _, err = run(capsys, "disable")
+    assert status == 3 and str(session / "dmcd.sock") in err and server.path not in err
+    assert server.methods == ["enable"]
+
+
+def test_a_daemon_that_never_answers_exits_within_the_timeout(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    server.replies["status"] = Reply(silent=True)
+    start = time.monotonic()
+    status, out, err = at(server, capsys, "--timeout", "0.2", "status")
+    elapsed = time.monotonic() - start
+    assert (status, out) == (ctl.EXIT_NO_ANSWER, "")
+    assert "no answer" in err and server.path in err and "0.2 s" in err
+    assert 0.2 <= elapsed < 2.0
+
+
+def test_a_closed_connection_exits_4(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    server.replies["reset"] = Reply(close=True)
+    status, _, err = at(server, capsys, "reset")
+    assert status == 4 and "closed the connection" in err
+
+
+def test_garbage_exits_4(server: FakeServer, capsys: pytest.CaptureFixture[str]) -> None:
+    server.replies["status"] = Reply(raw=b"this is not JSON\n")
+    status, _, err = at(server, capsys, "status")
+    assert status == 4 and "unreadable answer" in err
+    server.replies["status"] = Reply(raw=b'{"id": 1, "result": {}}\n')
+    status, _, err = at(server, capsys, "status")
+    assert status == 4 and "not a JSON-RPC 2.0 answer" in err
+
+
+def test_stale_answers_and_notifications_are_skipped(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    stale = protocol.response(999, {"state": "stale"})
+    server.replies["status"] = Reply(raw=stale + protocol.response(1, {"state": "holding"}))
+    assert at(server, capsys, "status", "--json")[1] == '{"state": "holding"}\n'
+    server.replies["status"] = Reply({"state": "moving"}, before=telemetry(3))
+    assert at(server, capsys, "status", "--json")[1] == '{"state": "moving"}\n'
+
+
+ARGUMENT_ERRORS = [
+    (["move", "nan"], "X"),
+    (["move", "1e999"], "X"),
+    (["move", "abc"], "X"),
+    (["move", "2000"], "X"),
+    (["move", "0.1", "--vmax", "-1"], "--vmax"),
+    (["move", "0.1", "--amax", "inf"], "--amax"),
+    (["move", "0.1", "--jmax", "0"], "--jmax"),
+    (["move", "0.1", "--smax", "NaN"], "--smax"),
+    (["move", "0.1", "--wait", "--wait-timeout", "0"], "--wait-timeout"),
+    (["move"], "X"),
+    (["set-position", "inf"], "X"),
+    (["set-position"], "X"),
+    (["watch", "--rate", "0"], "--rate"),
+    (["watch", "--rate", "2000"], "--rate"),
+    (["watch", "--fields", "x,bogus"], "--fields"),
+    (["watch", "--fields", "x,,v"], "--fields"),
+    (["watch", "--fields", "x,x"], "--fields"),
+    (["watch", "--count", "0"], "--count"),
+    (["watch", "--count", "1.5"], "--count"),
+    (["record", "--seconds", "-1", "--out", "r.csv"], "--seconds"),
+    (["record", "--seconds", "inf", "--out", "r.csv"], "--seconds"),
+    (["record", "--out", "r.csv"], "--seconds"),
+    (["record", "--seconds", "1"], "--out"),
+    (["plot", "r.csv"], "--out"),
+    (["--timeout", "0", "status"], "--timeout"),
+    (["status", "--timeout", "nan"], "--timeout"),
+    (["--socket", "", "status"], "--socket"),
+    (["call", "move", "[1]"], "PARAMS"),
+    (["call", "move", '{"position": NaN}'], "PARAMS"),
+    (["call", "move", "{"], "PARAMS"),
+    (["teleport"], "teleport"),
+    (["status", "extra"], "extra"),
+    ([], "COMMAND"),
+]
+
+
+@pytest.mark.parametrize(("argv", "name"), ARGUMENT_ERRORS)
+def test_bad_arguments_exit_2_naming_the_argument(
+    server: FakeServer, capsys: pytest.CaptureFixture[str], argv: list[str], name: str
+) -> None:
+    status, out, err = at(server, capsys, *argv)
+    assert (status, out) == (2, "")
+    assert name in err
+    assert server.received == []  # nothing is sent
+
+
+def test_bad_output_paths_exit_2_before_any_request(
+    server: FakeServer, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    missing = tmp_path / "no" / "such.csv"
+    status, _, err = at(server, capsys, "record", "--seconds", "1", "--out", str(missing))
+    assert status == 2 and "--out" in err and "does not exist" in err
+    status, _, err = at(server, capsys, "record", "--seconds", "1", "--out", str(tmp_path))
+    assert status == 2 and "is a directory" in err
+    csv_path = tmp_path / "r.csv"
+    csv_path.write_text("t,x\n0,0\n")
+    status, _, err = at(server, capsys, "plot", str(csv_path), "--out", str(tmp_path / "p.txt"))
+    assert status == 2 and "--out must end in .png" in err
+    assert server.received == []
+
+
+# -- watch ----------------------------------------------------------------------------------
+
+
+def test_watch_prints_a_header_and_one_line_per_notification(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    server.replies["subscribe"] = Reply(stream=telemetry(10, state="moving"))
+    status, out, err = at(server, capsys, "watch", "--fields", "t,x,state", "--count", "3")
+    assert status == 0, err
+    lines = out.splitlines()
+    assert len(lines) == 1 + 3
+    assert lines[0].split() == ["t", "[s]", "x", "[mm]", "state"]
+    assert [line.split() for line in lines[1:]] == [
+        ["0.000", "10.000", "moving"],
+        ["0.100", "10.001", "moving"],
+        ["0.200", "10.002", "moving"],
+    ]
+    assert server.calls == [
+        ("subscribe", {"fields": ["t", "x", "state"], "rate_hz": ctl.WATCH_RATE}),
+        ("unsubscribe", {}),
+    ]
+
+
+def test_watch_json_is_one_object_per_line(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    sent = telemetry(5)
+    server.replies["subscribe"] = Reply(before=sent[:1], stream=sent[1:])
+    status, out, _ = at(server, capsys, "watch", "--json", "--count", "4", "--rate", "50")
+    assert status == 0
+    assert [json.loads(line) for line in out.splitlines()] == sent[:4]
+    assert server.calls[0] == ("subscribe", {"fields": list(ctl.WATCH_FIELDS), "rate_hz": 50.0})
+
+
+def test_watch_missing_fields_show_as_dashes(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    server.replies["subscribe"] = Reply(stream=[{"t": 1.5}])
+    status, out, _ = at(server, capsys, "watch", "--fields", "t,u", "--count", "1")
+    assert status == 0
+    assert out.splitlines()[1].split() == ["1.500", "-"]
+
+
+def test_watch_ends_with_0_on_ctrl_c(
+    server: FakeServer, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    server.replies["subscribe"] = Reply(stream=telemetry(5))
+    real = ctl_commands.Connection.notification
+    seen: list[int] = []
+
+    def interrupted(
+        self: ctl_commands.Connection, timeout: float, method: str = "telemetry"
+    ) -> Any:
+        seen.append(1)
+        if len(seen) > 2:
+            raise KeyboardInterrupt
+        return real(self, timeout, method)
+
+    monkeypatch.setattr(ctl_commands.Connection, "notification", interrupted)
+    status, out, _ = at(server, capsys, "watch", "--fields", "t")
+    assert status == 0
+    assert len(out.splitlines()) == 1 + 2
+
+
+def test_watch_gives_up_on_a_silent_daemon(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    start = time.monotonic()
+    status, _, err = at(server, capsys, "--timeout", "0.2", "watch", "--rate", "100")
+    assert status == 4 and "no telemetry" in err
+    assert time.monotonic() - start < 2.0
+
+
+# -- record and plot ------------------------------------------------------------------------
+
+
+def read_rows(path: Path) -> list[list[str]]:
+    with path.open(newline="") as f:
+        return list(csv.reader(f))
+
+
+def test_record_stops_by_the_notifications_own_t(
+    server: FakeServer, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    out = tmp_path / "rec.csv"
+    server.replies["subscribe"] = Reply(stream=telemetry(30, t0=5.0))
+    argv = ("record", "--seconds", "1", "--out", str(out), "--fields", "x,v", "--rate", "50")
+    status, stdout, err = at(server, capsys, *argv)
+    assert status == 0, err
+    rows = read_rows(out)
+    assert rows[0] == ["t", "x", "v"]  # t first, always
+    times = [float(r[0]) for r in rows[1:]]
+    assert times == pytest.approx([5.0 + 0.1 * i for i in range(11)])
+    assert float(rows[1][1]) == 0.01 and float(rows[1][2]) == 1e-3
+    assert "recorded 11 rows" in stdout and "stopped by t" in stdout and str(out) in stdout
+    assert server.calls == [
+        ("subscribe", {"fields": ["t", "x", "v"], "rate_hz": 50.0}),
+        ("unsubscribe", {}),
+    ]
+
+
+def test_record_json_and_default_fields(
+    server: FakeServer, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    out = tmp_path / "rec.csv"
+    server.replies["subscribe"] = Reply(stream=telemetry(10, state="holding", zone=1))
+    status, stdout, _ = at(
+        server, capsys, "record", "--seconds", "0.5", "--out", str(out), "--json"
+    )
+    assert status == 0
+    doc = json.loads(stdout)
+    assert doc == {
+        "out": str(out),
+        "fields": list(protocol.TELEMETRY_FIELDS),
+        "rows": 6,
+        "seconds": pytest.approx(0.5),
+        "stopped_by": "t",
+    }
+    rows = read_rows(out)
+    assert rows[0] == list(protocol.TELEMETRY_FIELDS)
+    header = rows[0]
+    assert rows[1][header.index("state")] == "holding"
+    assert rows[1][header.index("zone")] == "1"
+    assert rows[1][header.index("u")] == ""  # not in the notification: empty
+    assert server.calls[0] == (
+        "subscribe",
+        {"fields": list(protocol.TELEMETRY_FIELDS), "rate_hz": ctl.RECORD_RATE},
+    )
+
+
+def test_record_without_t_falls_back_to_the_wall_clock(
+    server: FakeServer, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    out = tmp_path / "rec.csv"
+    server.replies["subscribe"] = Reply(stream=[{"x": 0.01}] * 500, interval=0.01)
+    start = time.monotonic()
+    status, stdout, err = at(
+        server, capsys, "record", "--seconds", "0.2", "--out", str(out), "--json"
+    )
+    elapsed = time.monotonic() - start
+    assert status == 0, err
+    doc = json.loads(stdout)
+    assert doc["stopped_by"] == "wall clock"
+    assert doc["seconds"] == pytest.approx(0.2, abs=0.1)
+    assert 2 <= doc["rows"] < 500
+    assert len(read_rows(out)) == 1 + doc["rows"]
+    assert elapsed < 3.0
+
+
+def test_record_is_bounded_by_the_wall_clock_when_t_stalls(
+    server: FakeServer, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    out = tmp_path / "rec.csv"
+    server.replies["subscribe"] = Reply(stream=[{"t": 3.0, "x": 0.0}] * 500, interval=0.01)
+    start = time.monotonic()
+    argv = ("--timeout", "0.1", "record", "--seconds", "0.1", "--out", str(out), "--rate", "100")
+    status, stdout, err = at(server, capsys, *argv)
+    assert status == 0, err
+    assert "stopped by wall clock" in stdout
+    assert time.monotonic() - start < 3.0
+
+
+def test_record_gives_up_on_silence_keeping_the_rows(
+    server: FakeServer, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    out = tmp_path / "rec.csv"
+    server.replies["subscribe"] = Reply(stream=telemetry(3))
+    argv = ("--timeout", "0.2", "record", "--seconds", "10", "--out", str(out), "--rate", "100")
+    status, _, err = at(server, capsys, *argv)
+    assert status == 4
+    assert "no telemetry" in err and "3 rows" in err
+    assert len(read_rows(out)) == 1 + 3
+
+
+def write_recording(path: Path) -> None:
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(
+            ["t", "x", "x_ref", "v", "v_ref", "tau_a", "tau_b", "zone", "state", "jitter_us"]
+        )
+        for i in range(200):
+            t = i * 0.01
+            state = "holding" if i < 50 else "moving"
+            w.writerow([t, 0.01 * t, 0.01 * t + 1e-6, 0.01, 0.01, 0.1, -0.1, i % 3, state, ""])
+
+
+def test_plot_writes_a_png(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    source, out = tmp_path / "rec.csv", tmp_path / "rec.png"
+    write_recording(source)
+    status, stdout, err = run(capsys, "plot", str(source), "--out", str(out))
+    assert status == 0, err
+    assert out.read_bytes()[:8] == PNG_MAGIC
+    assert str(out) in stdout and "200 rows" in stdout
+    status, stdout, _ = run(capsys, "plot", str(source), "--out", str(out), "--json")
+    doc = json.loads(stdout)
+    assert doc["rows"] == 200 and doc["columns"][:3] == ["t", "x", "x_ref"]
+    assert "state" not in doc["columns"] and "jitter_us" not in doc["columns"]  # text, empty
+
+
+def test_plot_reads_what_record_wrote(
+    server: FakeServer, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    pytest.importorskip("matplotlib")
+    source, out = tmp_path / "rec.csv", tmp_path / "rec.svg"
+    server.replies["subscribe"] = Reply(stream=telemetry(20, state="moving"))
+    assert at(server, capsys, "record", "--seconds", "1", "--out", str(source))[0] == 0
+    status, _, err = run(capsys, "plot", str(source), "--out", str(out))
+    assert status == 0, err
+    assert out.read_text().lstrip().startswith("<?xml")
+
+
+def test_plot_without_matplotlib_says_what_to_install(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    source, out = tmp_path / "rec.csv", tmp_path / "rec.png"
+    write_recording(source)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    status, stdout, err = run(capsys, "plot", str(source), "--out", str(out))
+    assert (status, stdout) == (1, "")
+    assert "dmcd[plot]" in err
+    assert not out.exists()
+
+
+def test_plot_refuses_what_is_not_a_recording(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "p.png"
+    bad = tmp_path / "bad.csv"
+    for text in ("x,v\n1,2\n", "", "t,x\n"):
+        bad.write_text(text)
+        status, _, err = run(capsys, "plot", str(bad), "--out", str(out))
+        assert status == 2 and "FILE.csv" in err and str(bad) in err
+    bad.write_text("t,state\n0,idle\n")
+    status, _, err = run(capsys, "plot", str(bad), "--out", str(out))
+    assert status == 2 and "no numeric column" in err
+    status, _, err = run(capsys, "plot", str(tmp_path / "none.csv"), "--out", str(out))
+    assert status == 2 and "No such file" in err
+    assert not out.exists()
+
+
+# -- the program ----------------------------------------------------------------------------
+
+
+def test_version_and_help(capsys: pytest.CaptureFixture[str]) -> None:
+    assert run(capsys, "--version") == (0, f"dmcctl {dmcd.__version__}\n", "")
+    status, out, _ = run(capsys, "--help")
+    assert status == 0
+    for command in ("move", "status", "watch", "record", "plot", "set-position", "exit status"):
+        assert command in out
+    status, out, _ = run(capsys, "record", "--help")
+    assert status == 0 and "--seconds" in out and "--out" in out
+
+
+def test_subprocess_python_m_dmcd_ctl_version() -> None:
+    path = [str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
+    done = subprocess.run(
+        [sys.executable, "-m", "dmcd.ctl", "--version"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
+        check=False,
+    )
+    assert (done.returncode, done.stdout.strip()) == (0, f"dmcctl {dmcd.__version__}")
