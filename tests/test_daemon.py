@@ -148,3 +148,23 @@ def test_errors_over_the_socket_and_a_subscriber_next_to_a_commander(
     finally:
         commander.close()
         watcher.close()
+
+
+def test_dmcctl_drives_the_real_daemon(daemon: tuple[subprocess.Popen[bytes], Path]) -> None:
+    _, path = daemon
+
+    def ctl(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "dmcd.ctl", "--socket", str(path), *args],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+
+    status = ctl("status", "--json")
+    assert status.returncode == 0, status.stderr
+    assert json.loads(status.stdout)["state"] == "holding"
+    moved = ctl("move", "0.002", "--settle", "--json")
+    assert moved.returncode == 0, moved.stderr
+    doc = json.loads(moved.stdout)
+    assert abs(doc["status"]["true_position"] - 0.002) <= TOLERANCE_M
+    refused = ctl("move", "5")
+    assert refused.returncode == 1 and "soft limits" in refused.stderr

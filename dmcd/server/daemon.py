@@ -40,11 +40,11 @@ SERVICE_MARGIN_NS = 150_000
 
 
 def default_socket_path() -> str:
-    """$DMCD_SOCKET, else $XDG_RUNTIME_DIR/dmcd.sock, else /run/dmcd/dmcd.sock."""
-    if os.environ.get("DMCD_SOCKET"):
-        return os.environ["DMCD_SOCKET"]
-    runtime = os.environ.get("XDG_RUNTIME_DIR")
-    return os.path.join(runtime, "dmcd.sock") if runtime else "/run/dmcd/dmcd.sock"
+    """$DMCD_SOCKET, else what dmcctl looks for first ($XDG_RUNTIME_DIR/dmcd.sock when it
+    is an absolute path, else /run/dmcd/dmcd.sock)."""
+    from dmcd.ctl import default_socket
+
+    return os.environ.get("DMCD_SOCKET") or default_socket()
 
 
 @dataclass
@@ -251,6 +251,14 @@ class Daemon:
         t0 = self.t_s + self.period
         self.loop.follow(traj, t0, traj.duration, x1)
         return {"from": x0, "to": x1, "duration": traj.duration, "start": t0}
+
+    def _rpc_track(self, p: dict[str, Any]) -> Any:
+        raise RpcError(
+            protocol.METHOD_NOT_FOUND,
+            "track is not served yet: reference functions run in the daemon with a later step "
+            "(dmcd.trajectory.make_reference exists; stopping a tracked reference needs the "
+            "re-planning that stop needs)",
+        )
 
     def _rpc_stop(self, p: dict[str, Any]) -> Any:
         if self.moving:
