@@ -1,6 +1,6 @@
-"""The ``dmcd`` command line: the imperative shell around the planner (and later the daemon).
+"""The ``dmcd`` command line: the imperative shell around the planner, simulator and daemon.
 
-Subcommands register themselves in ``COMMANDS``; this release has ``plan`` and ``simulate``. Every
+Subcommands register themselves in ``COMMANDS``: ``plan``, ``simulate`` and ``run``. Every
 bad argument ends in exit status 2 with a message naming the argument; arguments and
 output paths are checked before any output is written.
 """
@@ -159,7 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The top-level parser with every registered subcommand."""
     parser = argparse.ArgumentParser(
         prog="dmcd",
-        description="dmcd: controller daemon for a dual-motor cart (this release: plan, simulate).",
+        description="dmcd: controller daemon for a dual-motor cart (plan, simulate, run).",
     )
     parser.add_argument("--version", action="version", version=f"dmcd {__version__}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
