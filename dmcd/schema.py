@@ -49,12 +49,15 @@ class DrivesConfig:
     """What the controller believes of the mechanics and the drives (the real cart's data).
 
     ``bus``: ``virtual`` (simulated EPOS3 drives on a python-can virtual bus, in process),
-    ``direct`` (the plant in memory, no bus). ``mode``: CiA 402 cyclic synchronous torque
+    ``direct`` (the plant in memory, no bus), ``socketcan`` (the real drives on
+    ``channel``, for ``dmcd run``). ``mode``: CiA 402 cyclic synchronous torque
     (``cst``, 0x6071 in ‰ of the rated torque) or maxon's current mode (``current``,
     0x2030 in mA through ``torque_constant_nm_per_a``).
     """
 
-    bus: Literal["virtual", "direct"] = "virtual"
+    bus: Literal["virtual", "direct", "socketcan"] = "virtual"
+    channel: str = "can0"  # socketcan: the interface, brought up at 1 Mbit/s by the system
+    rx_timeout_s: float = 4e-4  # a real bus: how long a cycle waits for both TPDOs
     node_ids: tuple[int, int] = (1, 2)
     master_node_id: int = 127
     mode: Literal["cst", "current"] = "cst"
@@ -80,6 +83,9 @@ class DrivesConfig:
         _positive("rated_torque_nm", self.rated_torque_nm, "N·m")
         _positive("torque_constant_nm_per_a", self.torque_constant_nm_per_a, "N·m/A")
         _positive("sdo_timeout_s", self.sdo_timeout_s, "s")
+        _positive("rx_timeout_s", self.rx_timeout_s, "s")
+        if not (isinstance(self.channel, str) and self.channel):
+            raise ConfigError(f"channel must name a CAN interface, got {self.channel!r}")
         ids = (*self.node_ids, self.master_node_id)
         if not all(isinstance(i, int) and 1 <= i <= 127 for i in ids) or len(set(ids)) != 3:
             raise ConfigError(

@@ -178,3 +178,19 @@ def test_position_source_scale_needs_a_scale_and_the_direct_backend() -> None:
 def test_config_sim_yaml_spells_out_the_defaults() -> None:
     path = Path(__file__).resolve().parent.parent / "config" / "sim.yaml"
     assert load_yaml(Config, path) == Config()
+
+
+def test_config_cart_yaml_is_the_real_cart_on_socketcan() -> None:
+    from dmcd.drives.epos3 import DriveSetupError
+    from dmcd.runtime.backends import open_backend
+
+    path = Path(__file__).resolve().parent.parent / "config" / "cart.yaml"
+    cart = load_yaml(Config, path)
+    assert cart.drives.bus == "socketcan" and cart.drives.channel == "can0"
+    assert cart.daemon.socket_path == "/run/dmcd/dmcd.sock"
+    assert cart.controller == Config().controller  # the simulated cart's gains to start
+    # this machine has no CAN interface: opening it fails with what to do, naming it
+    with pytest.raises(DriveSetupError, match=r"socketcan interface 'can0'.*ip link set can0"):
+        open_backend(cart, 0.0)
+    with pytest.raises(ConfigError, match="dmcd simulate needs the simulated cart"):
+        simulate(cart, 0.1, 0.05)

@@ -63,7 +63,7 @@ class Backend:
     """An open backend: the drives, the simulated plant (the truth), and how to close."""
 
     drives: DrivePair
-    cart: Cart
+    cart: Cart | None  # the simulated plant; None on a real bus
     closer: ExitStack
     bus: CanopenDrives | None = None
     sim: SimulatedCart | None = None
@@ -122,6 +122,8 @@ def open_backend(
     if d.bus == "direct":
         direct = DirectDrives(config.plant, x0_m, period, d.torque_delay_cycles)
         return Backend(direct, direct.cart, stack)
+    if d.bus == "socketcan":
+        return _open_socketcan(config, stack, canlog, progress)
     try:
         # no trailing digits: python-can's log writers read those as a channel number
         channel = f"dmcd-sim-{uuid.uuid4().hex}-virtual"
@@ -152,15 +154,50 @@ def open_backend(
         raise
 
 
+def _open_socketcan(
+    config: Config,
+    stack: ExitStack,
+    canlog: str | None,
+    progress: Callable[[str], None] | None,
+) -> Backend:
+    """The real drives on a socketcan interface (the cart PC)."""
+    d = config.drives
+    try:
+        try:
+            bus = can.Bus(interface="socketcan", channel=d.channel)
+        except (OSError, can.CanError, ImportError) as exc:
+            raise DriveSetupError(
+                f"cannot open socketcan interface {d.channel!r}: {exc} (is it up? "
+                f"ip link set {d.channel} up type can bitrate 1000000)"
+            ) from exc
+        stack.callback(bus.shutdown)
+        logger: Any = None
+        if canlog is not None:
+            writer = can.Logger(canlog)
+            stack.callback(writer.stop)
+            logger = SafeLog(writer)
+        configure_over_sdo(bus, None, config, logger, progress)
+        drives = CanopenDrives(
+            bus, tuple(d.node_ids), d.units(), d.mode, config.period_s,  # type: ignore[arg-type]
+            d.master_node_id, d.master_heartbeat_ms / 1000.0, listener=logger,
+            rx_timeout_s=d.rx_timeout_s,
+        )  # fmt: skip
+        enable(drives, d.enable_timeout_cycles, config.period_s)
+        return Backend(drives, None, stack, drives)
+    except BaseException:
+        stack.close()
+        raise
+
+
 def configure_over_sdo(
     bus: can.BusABC,
-    sim: SimulatedCart,
+    sim: SimulatedCart | None,
     config: Config,
     logger: Any,
     progress: Callable[[str], None] | None,
 ) -> None:
-    """SDO set-up of both drives, with canopen's blocking client: the simulated drives
-    answer from their own thread meanwhile, and both threads are stopped afterwards."""
+    """SDO set-up of both drives, with canopen's blocking client; simulated drives (if
+    any) answer from their own thread meanwhile, and both threads stop afterwards."""
     network = canopen.Network(bus)
 
     class Tap(can.Listener):
@@ -186,12 +223,14 @@ def configure_over_sdo(
         network.send_message = logged  # type: ignore[method-assign]
     notifier = can.Notifier(bus, listeners, 0.05)
     try:
-        sim.start_thread()
+        if sim is not None:
+            sim.start_thread()
         try:
             for setup in setups(config):
                 configure(network, load_od(setup.node_id), setup, progress)
         finally:
-            sim.stop_thread()
+            if sim is not None:
+                sim.stop_thread()
     finally:
         notifier.stop()
 

@@ -72,6 +72,10 @@ def simulate(
         raise ConfigError(
             f"--duration gives {cycles} cycles at period_s={period}; at most {MAX_CYCLES}"
         )
+    if config.drives.bus == "socketcan":
+        raise ConfigError(
+            "dmcd simulate needs the simulated cart: drives.bus socketcan is for dmcd run"
+        )
     if canlog is not None and config.drives.bus == "direct":
         raise ConfigError("--canlog needs a CAN bus: drives.bus is direct")
     backend = open_backend(config, x0_m, canlog)
@@ -79,6 +83,7 @@ def simulate(
         loop = build_loop(config)
         loop.follow(traj, 0.0, traj.duration, x1_m)
         cart = backend.cart
+        assert cart is not None  # the simulated plant (bus virtual or direct)
 
         def truth() -> tuple[float, float, float, float]:
             g_a, g_b = cart.gaps_m()

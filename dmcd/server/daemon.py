@@ -93,10 +93,12 @@ class Daemon:
         self.bus = self.backend.bus
         self.loop = build_loop(cfg)
         cart = self.backend.cart
+        truth = None
+        if cart is not None:  # the simulated plant's truth for telemetry and status
 
-        def truth() -> tuple[float, float, float, float]:
-            g_a, g_b = cart.gaps_m()
-            return (cart.x_m, cart.v_m_s, g_a, g_b)
+            def truth() -> tuple[float, float, float, float]:
+                g_a, g_b = cart.gaps_m()
+                return (cart.x_m, cart.v_m_s, g_a, g_b)
 
         self.ring = Telemetry(COLUMNS, max(1, round(10.0 / self.period)))
         self.runner = Runner(self.loop, self.backend.drives, self.period, self.ring, truth)
@@ -342,7 +344,7 @@ class Daemon:
             "moving": self.moving,
             "settled": self.settled_since is not None,
             "fault": self._fault(),
-            "true_position": cart.x_m,  # the simulated plant's truth
+            "true_position": cart.x_m if cart is not None else None,  # simulated only
             "drives": [
                 {"node": d.node_id, "state": cia402.State(d.state).name,
                  "statusword": d.statusword, "nmt": d.nmt_state,
