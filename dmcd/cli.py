@@ -151,7 +151,14 @@ def add_run(commands: Any) -> None:
     add_run_parser(commands)
 
 
-COMMANDS: tuple[Callable[[Any], None], ...] = (add_plan_parser, add_simulate, add_run)
+def add_sim(commands: Any) -> None:
+    """Register ``dmcd sim-drives`` (the simulated drives as their own process)."""
+    from dmcd.sim_cli import add_sim_parser
+
+    add_sim_parser(commands)
+
+
+COMMANDS: tuple[Callable[[Any], None], ...] = (add_plan_parser, add_simulate, add_run, add_sim)
 """One registration function per subcommand (``bench`` comes later)."""
 
 

@@ -55,8 +55,10 @@ class DrivesConfig:
     0x2030 in mA through ``torque_constant_nm_per_a``).
     """
 
-    bus: Literal["virtual", "direct", "socketcan"] = "virtual"
-    channel: str = "can0"  # socketcan: the interface, brought up at 1 Mbit/s by the system
+    bus: Literal["virtual", "direct", "socketcan", "remote"] = "virtual"
+    # socketcan: the interface (brought up at 1 Mbit/s by the system); remote: the URL of
+    # a python-can-remote server, e.g. ws://127.0.0.1:54701/
+    channel: str = "can0"
     rx_timeout_s: float = 4e-4  # a real bus: how long a cycle waits for both TPDOs
     node_ids: tuple[int, int] = (1, 2)
     master_node_id: int = 127

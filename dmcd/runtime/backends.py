@@ -122,7 +122,7 @@ def open_backend(
     if d.bus == "direct":
         direct = DirectDrives(config.plant, x0_m, period, d.torque_delay_cycles)
         return Backend(direct, direct.cart, stack)
-    if d.bus == "socketcan":
+    if d.bus in ("socketcan", "remote"):
         return _open_socketcan(config, stack, canlog, progress)
     try:
         # no trailing digits: python-can's log writers read those as a channel number
@@ -164,11 +164,15 @@ def _open_socketcan(
     d = config.drives
     try:
         try:
-            bus = can.Bus(interface="socketcan", channel=d.channel)
+            bus = can.Bus(interface=d.bus, channel=d.channel)
         except (OSError, can.CanError, ImportError) as exc:
+            hint = (
+                f"is it up? ip link set {d.channel} up type can bitrate 1000000"
+                if d.bus == "socketcan"
+                else "is the python-can-remote server running?"
+            )
             raise DriveSetupError(
-                f"cannot open socketcan interface {d.channel!r}: {exc} (is it up? "
-                f"ip link set {d.channel} up type can bitrate 1000000)"
+                f"cannot open {d.bus} interface {d.channel!r}: {exc} ({hint})"
             ) from exc
         stack.callback(bus.shutdown)
         logger: Any = None

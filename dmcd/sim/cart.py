@@ -154,6 +154,24 @@ class SimulatedCart:
 
     # ------------------------------------------------------------------ pumping
 
+    def handle(self, msg: can.Message) -> None:
+        """Process one received frame now (a caller that reads the bus itself)."""
+        self._dispatch(msg)
+
+    def idle_tick(self) -> None:
+        """One period passes without a SYNC: the master has gone silent. As real drives
+        with clocks of their own, the plant moves on under the active torques and the
+        drives supervise their heartbeat consumers (no TPDO: nothing asked for one)."""
+        if not self._started:
+            return
+        a, b = self.drives
+        cart = self.cart
+        self.clock.advance()
+        cart.step(a.torque_nm, b.torque_nm, self.clock.period_s)
+        counts_a, counts_b = cart.encoder_counts()
+        a.latch_and_transmit(-1, counts_a, cart.w_a_m_s)
+        b.latch_and_transmit(-1, counts_b, cart.w_b_m_s)
+
     def pump(self) -> int:
         """Process every frame waiting on the bus, in this thread; returns how many."""
         if self._thread is not None:
