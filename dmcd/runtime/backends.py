@@ -89,6 +89,15 @@ class Backend:
             self.closer.close()
 
 
+def open_log(canlog: str | None, stack: ExitStack) -> SafeLog | None:
+    """python-can's writer for ``canlog`` (format by suffix), closed with the backend."""
+    if canlog is None:
+        return None
+    writer = can.Logger(canlog)
+    stack.callback(writer.stop)
+    return SafeLog(writer)
+
+
 def setups(config: Config) -> list[Epos3Setup]:
     d = config.drives
     units = d.units()
@@ -123,7 +132,7 @@ def open_backend(
         direct = DirectDrives(config.plant, x0_m, period, d.torque_delay_cycles)
         return Backend(direct, direct.cart, stack)
     if d.bus in ("socketcan", "remote"):
-        return _open_socketcan(config, stack, canlog, progress)
+        return _open_real_bus(config, stack, canlog, progress)
     try:
         # no trailing digits: python-can's log writers read those as a channel number
         channel = f"dmcd-sim-{uuid.uuid4().hex}-virtual"
@@ -137,11 +146,7 @@ def open_backend(
                            torque_constant_nm_per_a=d.torque_constant_nm_per_a),
         )  # fmt: skip
         stack.callback(sim.close)
-        logger: Any = None
-        if canlog is not None:
-            writer = can.Logger(canlog)
-            stack.callback(writer.stop)
-            logger = SafeLog(writer)
+        logger = open_log(canlog, stack)
         configure_over_sdo(master_bus, sim, config, logger, progress)
         drives = CanopenDrives(
             master_bus, tuple(d.node_ids), d.units(), d.mode, period,  # type: ignore[arg-type]
@@ -154,13 +159,13 @@ def open_backend(
         raise
 
 
-def _open_socketcan(
+def _open_real_bus(
     config: Config,
     stack: ExitStack,
     canlog: str | None,
     progress: Callable[[str], None] | None,
 ) -> Backend:
-    """The real drives on a socketcan interface (the cart PC)."""
+    """The real drives on socketcan (the cart PC), or drives across processes (remote)."""
     d = config.drives
     try:
         try:
@@ -175,11 +180,7 @@ def _open_socketcan(
                 f"cannot open {d.bus} interface {d.channel!r}: {exc} ({hint})"
             ) from exc
         stack.callback(bus.shutdown)
-        logger: Any = None
-        if canlog is not None:
-            writer = can.Logger(canlog)
-            stack.callback(writer.stop)
-            logger = SafeLog(writer)
+        logger = open_log(canlog, stack)
         configure_over_sdo(bus, None, config, logger, progress)
         drives = CanopenDrives(
             bus, tuple(d.node_ids), d.units(), d.mode, config.period_s,  # type: ignore[arg-type]
