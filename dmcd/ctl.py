@@ -51,6 +51,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from dmcd import __version__
+from dmcd.cli import exit_status
 from dmcd.ctl_commands import (
     EXIT_ERROR,
     EXIT_NO_ANSWER,
@@ -535,20 +536,13 @@ def run_call(args: argparse.Namespace) -> int:
 # -- the entry point ------------------------------------------------------------------------
 
 
-def _status(exc: SystemExit) -> int:
-    code = exc.code
-    if code is None:
-        return EXIT_OK
-    return code if isinstance(code, int) else EXIT_USAGE
-
-
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``dmcctl``; returns the exit status (see the module docstring)."""
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:
-        return _status(exc)
+        return exit_status(exc)
     handler: Handler = args.handler
     command_parser: argparse.ArgumentParser = args.command_parser
     try:
