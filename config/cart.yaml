@@ -46,3 +46,4 @@ daemon:
   soft_max_m: 0.5
   fifo_priority: 80
   lock_memory: true
+  state_dir: /var/lib/dmcd     # flight recordings (systemd StateDirectory=dmcd)

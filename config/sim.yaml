@@ -149,3 +149,5 @@ daemon:
   fifo_priority: 80
   lock_memory: true
   settle_window_s: 0.05
+  state_dir: ''               # flight recordings; empty: $STATE_DIRECTORY, $XDG_STATE_HOME/dmcd
+  recorder_seconds: 10.0

@@ -60,6 +60,8 @@ class DrivesConfig:
     # a python-can-remote server, e.g. ws://127.0.0.1:54701/
     channel: str = "can0"
     rx_timeout_s: float = 4e-4  # a real bus: how long a cycle waits for both TPDOs
+    # cycles in a row without both TPDOs (the last torques are repeated) before a fault
+    max_missed_feedback: int = 3
     node_ids: tuple[int, int] = (1, 2)
     master_node_id: int = 127
     mode: Literal["cst", "current"] = "cst"
@@ -93,6 +95,11 @@ class DrivesConfig:
             raise ConfigError(
                 f"node_ids {self.node_ids!r} and master_node_id {self.master_node_id!r} must be "
                 "three different CANopen node ids in 1..127"
+            )
+        if not (isinstance(self.max_missed_feedback, int) and 1 <= self.max_missed_feedback <= 100):
+            raise ConfigError(
+                f"max_missed_feedback must be an integer in 1..100 cycles, "
+                f"got {self.max_missed_feedback!r}"
             )
         for name in ("master_heartbeat_ms", "drive_heartbeat_ms", "heartbeat_timeout_ms"):
             value = getattr(self, name)
@@ -169,6 +176,10 @@ class DaemonConfig:
     fifo_priority: int = 80  # 0: leave the scheduler alone
     lock_memory: bool = True
     settle_window_s: float = 0.05  # "settled": within the tolerance this long
+    # flight recordings: empty = $STATE_DIRECTORY (systemd), else $XDG_STATE_HOME/dmcd,
+    # else ~/.local/state/dmcd
+    state_dir: str = ""
+    recorder_seconds: float = 10.0  # the flight recorder's span of per-cycle telemetry
 
     def __post_init__(self) -> None:
         for name in ("soft_min_m", "soft_max_m", "start_position_m"):
@@ -184,6 +195,11 @@ class DaemonConfig:
                 f"fifo_priority must be in 0..99 (0 = off), got {self.fifo_priority!r}"
             )
         _positive("settle_window_s", self.settle_window_s, "s")
+        if not isinstance(self.state_dir, str):
+            raise ConfigError(f"state_dir must be a directory path, got {self.state_dir!r}")
+        r = self.recorder_seconds
+        if not (isinstance(r, int | float) and 0.1 <= r <= 600.0):
+            raise ConfigError(f"recorder_seconds must be in [0.1, 600] s, got {r!r}")
 
 
 @dataclass(frozen=True)

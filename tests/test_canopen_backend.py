@@ -113,9 +113,37 @@ def test_each_cycle_carries_one_sync_and_one_pdo_each_way_per_drive(
 # -- malformed frames, with a scripted drive ----------------------------------------------
 
 
-def scripted(channel: str) -> tuple[CanopenDrives, can.BusABC]:
-    master, drive = bus(channel), bus(channel)
-    backend = CanopenDrives(master, (1, 2), Config().drives.units(), "cst", T, 127, 0.1)
+class ScriptedDrive:
+    """The drives' end of the bus: frames queued with ``send`` go out when the master's
+    SYNC has been sent (as a drive answers a SYNC); ``send_now`` sends at once."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self.bus = bus
+        self.queue: list[can.Message] = []
+
+    def send(self, msg: can.Message) -> None:
+        self.queue.append(msg)
+
+    def send_now(self, msg: can.Message) -> None:
+        self.bus.send(msg)
+
+    def answer(self) -> None:
+        for msg in self.queue:
+            self.bus.send(msg)
+        self.queue.clear()
+
+    def recv(self, timeout: float) -> can.Message | None:
+        return self.bus.recv(timeout)
+
+    def shutdown(self) -> None:
+        self.bus.shutdown()
+
+
+def scripted(channel: str) -> tuple[CanopenDrives, ScriptedDrive]:
+    master, drive = bus(channel), ScriptedDrive(bus(channel))
+    backend = CanopenDrives(
+        master, (1, 2), Config().drives.units(), "cst", T, 127, 0.1, pump=drive.answer
+    )
     return backend, drive
 
 
@@ -148,6 +176,26 @@ def test_malformed_frames_are_counted_and_never_used(channel: str) -> None:
         assert backend.report_anomalies() == {}  # reported once
     finally:
         backend.bus.shutdown()
+        drive.shutdown()
+
+
+def test_a_tpdo_after_its_cycle_is_counted_late_and_never_taken_as_fresh(channel: str) -> None:
+    master, drive = bus(channel), bus(channel)
+    backend = CanopenDrives(
+        master, (1, 2), Config().drives.units(), "cst", T, 127, 0.1, rx_timeout_s=0.002
+    )
+    try:
+        enabled = cia402.statusword(cia402.State.OPERATION_ENABLED)
+        assert not backend.sync(0.0).ok  # nobody answers within the 2 ms
+        # the answers to that SYNC arrive between cycles: late, whatever their counts say
+        drive.send(tpdo(1, enabled, 100))
+        drive.send(tpdo(2, enabled, 200))
+        fb = backend.sync(T)
+        assert not fb.ok
+        assert backend.anomalies["late_tpdo"] == 2
+        assert [d.state for d in backend.drives] == [cia402.State.OPERATION_ENABLED] * 2
+    finally:
+        master.shutdown()
         drive.shutdown()
 
 

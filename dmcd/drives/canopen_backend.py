@@ -162,15 +162,21 @@ class CanopenDrives:
     def sync(self, t_s: float) -> Feedback:
         """Send SYNC (and the master heartbeat when due); collect both TPDOs."""
         self.t_s = t_s + self.log_offset_s
+        a, b = self.drives
+        a.tpdo_seen = b.tpdo_seen = False
+        recv = self.bus.recv
+        while (msg := recv(0.0)) is not None:  # what came after the last cycle's deadline
+            self._receive(msg)
+        # a TPDO here answers an earlier SYNC: its state counts, its counts are not fresh
+        if a.tpdo_seen or b.tpdo_seen:
+            self.anomalies["late_tpdo"] += a.tpdo_seen + b.tpdo_seen
         self._send(self.sync_msg)
         if self.cycle % self.heartbeat_every == 0:
             self._send(self.heartbeat_msg)
         self.cycle += 1
         if self.pump is not None:
             self.pump()
-        a, b = self.drives
         a.tpdo_seen = b.tpdo_seen = False
-        recv = self.bus.recv
         if self.rx_timeout_s > 0.0:  # a real bus: wait for both TPDOs, up to the deadline
             deadline = time.monotonic() + self.rx_timeout_s
             while not (a.tpdo_seen and b.tpdo_seen):

@@ -90,7 +90,9 @@ def simulate(
             return (cart.x_m, cart.v_m_s, g_a, g_b)
 
         telemetry = Telemetry(COLUMNS, cycles)
-        runner = Runner(loop, backend.drives, period, telemetry, truth)
+        runner = Runner(
+            loop, backend.drives, period, telemetry, truth, config.drives.max_missed_feedback
+        )
 
         def tick(done: int) -> None:  # between cycles: bus anomalies, then the caller's
             backend.report()
