@@ -4,6 +4,7 @@ from dmcd.trajectory.limits import Limits
 from dmcd.trajectory.planner import PROFILES, plan
 from dmcd.trajectory.reference import FUNCTIONS, SIGNALS, Reference, make_reference
 from dmcd.trajectory.segments import Segment, State, Trajectory
+from dmcd.trajectory.stop import plan_stop
 
 __all__ = [
     "FUNCTIONS",
@@ -16,4 +17,5 @@ __all__ = [
     "Trajectory",
     "make_reference",
     "plan",
+    "plan_stop",
 ]
