@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import os
 import signal
 import socket
@@ -168,3 +169,86 @@ def test_dmcctl_drives_the_real_daemon(daemon: tuple[subprocess.Popen[bytes], Pa
     assert abs(doc["status"]["true_position"] - 0.002) <= TOLERANCE_M
     refused = ctl("move", "5")
     assert refused.returncode == 1 and "soft limits" in refused.stderr
+
+
+def test_stop_mid_move_is_a_planned_stop_short_of_the_target(
+    daemon: tuple[subprocess.Popen[bytes], Path],
+) -> None:
+    _, path = daemon
+    rpc = Rpc(path, timeout_s=40.0)
+    try:
+        start = rpc.call("status")["result"]["position"]
+        rpc.call("move", position=start + 0.15)  # 6.7 s, at vmax from 3.0 s to 3.7 s
+        time.sleep(3.1)
+        moving = rpc.call("status")["result"]
+        assert moving["motion"] == "move" and moving["velocity"] > 0.03
+        stop = rpc.call("stop")["result"]
+        assert not stop["stopped"] and stop["duration"] > 1.0
+        assert moving["position"] < stop["position"] < start + 0.14
+        assert rpc.call("status")["result"]["motion"] == "stop"
+        assert rpc.call("move", position=start)["error"]["code"] == -32002  # busy stopping
+        assert "result" in rpc.call("wait", until="settled", timeout=30)
+        status = rpc.call("status")["result"]
+        assert status["motion"] == "hold" and status["stop_reason"] == "stop requested"
+        assert abs(status["true_position"] - stop["position"]) <= TOLERANCE_M
+        assert rpc.call("stop")["result"] == {
+            "stopped": True, "position": stop["position"], "duration": 0.0
+        }  # fmt: skip
+    finally:
+        rpc.close()
+
+
+def test_track_a_sine_then_stop_it_and_refuse_bad_references(
+    daemon: tuple[subprocess.Popen[bytes], Path],
+) -> None:
+    _, path = daemon
+    rpc = Rpc(path, timeout_s=40.0)
+    try:
+        hold = rpc.call("status")["result"]["target"]
+        sine = {"amplitude": 0.002, "frequency": 0.5, "phase": -math.pi / 2, "offset": hold}
+        bad = rpc.call("track", signal="position", function="sine", params=sine)["error"]
+        assert bad["code"] == -32602 and "starts at" in bad["message"]  # a jump: refused
+        sine["offset"] = hold + 0.002  # x(0) = offset - amplitude: the holding position
+        fast = rpc.call("track", signal="position", function="sine",
+                        params={**sine, "frequency": 5.0})["error"]  # fmt: skip
+        assert fast["code"] == -32602 and "exceeds amax" in fast["message"]
+        done = rpc.call("track", signal="position", function="sine", params=sine, duration=2.0)
+        assert done["result"]["duration"] == 2.0
+        assert rpc.call("status")["result"]["motion"] == "track"
+        assert "result" in rpc.call("wait", until="idle", timeout=10)  # ends by itself
+        status = rpc.call("status")["result"]
+        assert status["stop_reason"] == "the track's duration ended"
+        assert abs(status["target"] - hold) <= 1e-6  # one whole period: back at rest
+        rpc.call("track", signal="position", function="sine", params=sine)  # open-ended
+        time.sleep(0.7)
+        status = rpc.call("status")["result"]
+        assert status["motion"] == "track" and abs(status["velocity"]) > 1e-3
+        assert abs(status["position"] - status["reference"]) < 5e-5
+        stop = rpc.call("stop")["result"]
+        assert not stop["stopped"]
+        assert "result" in rpc.call("wait", until="settled", timeout=20)
+        status = rpc.call("status")["result"]
+        assert status["motion"] == "hold" and status["stop_reason"] == "stop requested"
+        assert abs(status["true_position"] - stop["position"]) <= TOLERANCE_M
+    finally:
+        rpc.close()
+
+
+def test_sigterm_mid_move_stops_within_the_limits_then_exits_0(
+    daemon: tuple[subprocess.Popen[bytes], Path],
+) -> None:
+    proc, path = daemon
+    rpc = Rpc(path)
+    try:
+        start = rpc.call("status")["result"]["position"]
+        move = rpc.call("move", position=start + 0.3)["result"]  # 10.5 s
+        time.sleep(3.5)
+    finally:
+        rpc.close()
+    asked = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=15) == 0
+    took = time.monotonic() - asked
+    assert took < move["duration"] - 3.5 - 2.0  # it did not run the move to its end
+    err = proc.stderr.read().decode() if proc.stderr else ""
+    assert "stopping before exit" in err and "drives disabled, NMT stopped" in err

@@ -418,7 +418,12 @@ VALID: list[tuple[str, dict[str, Any], dict[str, Any]]] = [
     (
         "track",
         {"signal": "velocity", "function": "sine", "params": {"amplitude": 0.01}},
-        {"signal": "velocity", "function": "sine", "params": {"amplitude": 0.01}},
+        {"signal": "velocity", "function": "sine", "params": {"amplitude": 0.01}, "duration": None},
+    ),
+    (
+        "track",
+        {"signal": "position", "function": "constant", "params": {}, "duration": 2},
+        {"signal": "position", "function": "constant", "params": {}, "duration": 2.0},
     ),
     ("stop", {}, {}),
     ("quickstop", {}, {}),
@@ -518,6 +523,11 @@ INVALID: list[tuple[str, dict[str, Any], str]] = [
         "params.params must be an object of at most 64 members",
     ),
     ("track", {"signal": "position", "function": "sine"}, "params.params is required"),
+    (
+        "track",
+        {"signal": "position", "function": "sine", "params": {}, "duration": 0},
+        "params.duration must be a number in (0, 1e6] s, got 0",
+    ),
     ("stop", {"now": True}, "params.now is not a parameter of stop: it takes none"),
     ("status", {"x": 1}, "params.x is not a parameter of status"),
     ("set_position", {}, "params.position is required"),
@@ -620,7 +630,8 @@ def test_ranges_table() -> None:
     assert str(RANGES["position"]) == "[-1000, 1000] m"
     assert 0.05 in RANGES["position"] and math.nan not in RANGES["position"]
     assert True not in RANGES["rate_hz"] and "1" not in RANGES["rate_hz"]
-    assert set(P.SCHEMAS["track"]) == {"signal", "function", "params"}
+    assert set(P.SCHEMAS["track"]) == {"signal", "function", "params", "duration"}
+    assert str(RANGES["duration"]) == "(0, 1e6] s"
     assert SIGNALS == ("position", "velocity", "acceleration")
     assert tuple(TELEMETRY_FIELDS) == (
         "t", "x", "v", "x_ref", "v_ref", "a_ref", "u", "tau_a", "tau_b",

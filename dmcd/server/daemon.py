@@ -4,8 +4,12 @@ Start-up: configure the drives over SDO and enable them → hold the measured po
 (the reference starts where the cart is: no jump at enable) → serve. Each cycle: wait
 for the absolute deadline, run the cycle (SYNC, feedback, core, torques), record its
 timing, then — in what is left of the period — service the socket, answer waiters and
-send telemetry. On SIGTERM or SIGINT: a move in progress completes (the planner cannot
-yet brake from a moving state), then the drives are disabled and stopped; exit 0.
+send telemetry. On SIGTERM or SIGINT: a move or track in progress ends with a planned
+stop within the limits, then the drives are disabled and stopped; exit 0.
+
+Motion is one of ``hold``, ``move`` (a planned step), ``track`` (a reference function,
+checked every cycle by a :class:`TrackGuard`) and ``stop`` (a planned stop from whatever
+state the reference was in); ``status`` reports it, with why the last motion was cut short.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from typing import Any
 import structlog
 
 from dmcd.drives import cia402
+from dmcd.errors import PlanningError
 from dmcd.runtime import rt
 from dmcd.runtime.backends import Backend, open_backend
 from dmcd.runtime.clock import CycleStats, RealTimeClock
@@ -31,12 +36,16 @@ from dmcd.server import protocol
 from dmcd.server.protocol import Request, RpcError
 from dmcd.server.sdnotify import Notifier
 from dmcd.server.socket_server import DEFERRED, Client, SocketServer
-from dmcd.trajectory import Limits, plan
+from dmcd.trajectory import Limits, plan, plan_stop
+from dmcd.trajectory.track import START_VELOCITY_TOLERANCE_M_S, TrackGuard, plan_track
 
 log = structlog.get_logger("dmcd.daemon")
 
 SERVICE_MARGIN_NS = 150_000
 """Socket work stops this long before the next deadline."""
+WATCHDOG_MAX_SKIPPED_SHARE = 0.5
+"""WATCHDOG=1 is withheld when more than this share of the deadlines since the last one
+were skipped: the cycle no longer keeps its period."""
 
 
 def default_socket_path() -> str:
@@ -74,11 +83,18 @@ class Daemon:
         self.stats_cache: dict[str, Any] = {}
         self.stats_cache_t = -math.inf
         self.last_jitter_ns = 0
+        self.motion = "hold"
+        self.track_guard: TrackGuard | None = None
+        self.track_end_s = math.inf
+        self.stop_reason: str | None = None
+        self.exit_stop_planned = False
 
     # -- life cycle -----------------------------------------------------------------------
 
     def run(self) -> int:
         cfg = self.config
+        for sig in (signal.SIGTERM, signal.SIGINT):  # from the start: also during set-up
+            signal.signal(sig, self._on_signal)
         log.info("configuring drives", bus=cfg.drives.bus, nodes=list(cfg.drives.node_ids))
         self.backend: Backend = open_backend(cfg, cfg.daemon.start_position_m)
         try:
@@ -101,12 +117,13 @@ class Daemon:
                 return (cart.x_m, cart.v_m_s, g_a, g_b)
 
         self.ring = Telemetry(COLUMNS, max(1, round(10.0 / self.period)))
-        self.runner = Runner(self.loop, self.backend.drives, self.period, self.ring, truth)
+        self.runner = Runner(
+            self.loop, self.backend.drives, self.period, self.ring, truth,
+            max_missed=cfg.drives.max_missed_feedback,
+        )  # fmt: skip
         self.server = SocketServer(self.socket_path, self.dispatch)
         self.clock = RealTimeClock(self.period)
         notify = Notifier()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, self._on_signal)
         report = rt.apply(cfg.daemon.fifo_priority or None, cfg.daemon.lock_memory, True)
         for warning in report.warnings:
             log.warning("real-time set-up", detail=warning)
@@ -117,7 +134,8 @@ class Daemon:
         finally:
             self.server.close()
             rt.thaw_gc()
-            notify.stopping()
+            if not self.exit_stop_planned:
+                notify.stopping("stopping: disabling the drives")
         return 0
 
     def _on_signal(self, signum: int, frame: Any) -> None:
@@ -128,6 +146,9 @@ class Daemon:
         clock.start()
         watchdog = notify.watchdog_interval_s
         next_watchdog = 0.0
+        pinged = (0, 0)  # (cycles, skipped deadlines) at the last WATCHDOG=1
+        shown = "holding"  # what READY=1 said
+        stats = self.stats
         while True:
             timing = clock.wait_next()
             t = timing.k * self.period
@@ -140,11 +161,34 @@ class Daemon:
             self.server.service(clock.next_deadline_ns() - SERVICE_MARGIN_NS)
             if timing.k % 1000 == 0 and clock.next_deadline_ns() - time.monotonic_ns() > 400_000:
                 rt.collect_young()  # the GC is off in the cycle: young garbage goes here
-            if watchdog and t >= next_watchdog and self.runner.fault is None:
-                notify.watchdog()
+            if watchdog and t >= next_watchdog:
+                # healthy = the cycle keeps its period; a drive fault is reported, not fatal
+                cycles, skipped = stats.cycles - pinged[0], stats.skipped - pinged[1]
+                if skipped <= WATCHDOG_MAX_SKIPPED_SHARE * (cycles + skipped):
+                    notify.watchdog()
+                pinged = (stats.cycles, stats.skipped)
                 next_watchdog = t + watchdog / 2.0
-            if self.stop_requested and not self.moving:
-                return
+            if notify.enabled and not self.exit_stop_planned and (state := self.state) != shown:
+                shown = state
+                notify.status(self._status_line(state))
+            if self.stop_requested:
+                if not self.exit_stop_planned:
+                    self.exit_stop_planned = True
+                    log.info("stopping before exit", motion=self.motion)
+                    notify.stopping("stopping: a planned stop, then disabling the drives")
+                    self._stop("SIGTERM")
+                if not self.moving:
+                    return
+
+    def _status_line(self, state: str) -> str:
+        """The one line ``systemctl status`` shows for ``state``."""
+        if state == "faulted":
+            return f"faulted: {self._fault()}; send reset"
+        if state == "moving" and self.motion == "track":
+            return "tracking a reference"
+        if state == "moving":
+            return f"{self.motion} to {self.loop.target_m:.6f} m"
+        return state
 
     # -- state ----------------------------------------------------------------------------
 
@@ -171,6 +215,12 @@ class Daemon:
         return abs(loop.x_meas - loop.target_m) <= tol and abs(loop.v_hat) < 1e-3
 
     def _after_cycle(self, t: float) -> None:
+        motion = self.motion
+        if motion != "hold":
+            if not self.moving:
+                self.motion = "hold"
+            elif motion == "track":
+                self._guard_track(t)
         if self._settled():
             if self.settled_since is None:
                 self.settled_since = t
@@ -184,6 +234,45 @@ class Daemon:
             if sub is not None and now >= client.next_notify_ns:
                 client.next_notify_ns = now + int(1e9 / sub["rate_hz"])
                 client.send(protocol.notification("telemetry", self._fields(sub["fields"])))
+
+    def _guard_track(self, t: float) -> None:
+        loop = self.loop
+        assert self.track_guard is not None
+        why = self.track_guard.check(loop.x_ref, loop.v_ref, loop.a_ref)
+        t0 = t + self.period
+        if why is None and t0 >= self.track_end_s:
+            why = "the track's duration ended"
+            assert loop.reference is not None
+            x, v, _, _ = loop.reference.sample(t0 - loop.ref_t0_s)
+            if abs(v) <= START_VELOCITY_TOLERANCE_M_S:
+                # at rest: hold there, the acceleration step mirroring the one at the start
+                loop.hold(x)
+                self.motion = "hold"
+                self.track_guard = None
+                self.stop_reason = why
+                return
+        if why is not None:
+            log.warning("track ended with a planned stop", reason=why, t=t)
+            self._stop(why)
+
+    def _stop(self, reason: str) -> dict[str, Any]:
+        """A planned stop from the reference's state at the next cycle, within the move
+        limits; a move that would reach rest sooner by itself is left to finish."""
+        loop = self.loop
+        ref = loop.reference
+        t0 = self.t_s + self.period
+        if ref is None or not self.moving:
+            return {"stopped": True, "position": loop.target_m, "duration": 0.0}
+        state = ref.sample(t0 - loop.ref_t0_s)
+        traj = plan_stop(state, self.config.move.limits())
+        remaining = loop.ref_end_s - t0
+        if self.motion in ("move", "stop") and remaining <= traj.duration:
+            return {"stopped": False, "position": loop.target_m, "duration": max(remaining, 0.0)}
+        loop.follow(traj, t0, traj.duration, traj.end[0])
+        self.motion = "stop"
+        self.track_guard = None
+        self.stop_reason = reason
+        return {"stopped": False, "position": traj.end[0], "duration": traj.duration}
 
     def _check_waiters(self, t: float) -> None:
         window = self.config.daemon.settle_window_s
@@ -252,27 +341,41 @@ class Daemon:
             raise RpcError(protocol.INVALID_PARAMS, str(exc)) from exc
         t0 = self.t_s + self.period
         self.loop.follow(traj, t0, traj.duration, x1)
+        self.motion = "move"
+        self.stop_reason = None
         return {"from": x0, "to": x1, "duration": traj.duration, "start": t0}
 
     def _rpc_track(self, p: dict[str, Any]) -> Any:
-        raise RpcError(
-            protocol.METHOD_NOT_FOUND,
-            "track is not served yet: reference functions run in the daemon with a later step "
-            "(dmcd.trajectory.make_reference exists; stopping a tracked reference needs the "
-            "re-planning that stop needs)",
-        )
+        self._require_enabled()
+        if self.moving:
+            raise RpcError(protocol.BUSY, f"a {self.motion} is running; stop it first")
+        d = self.config.daemon
+        limits = self.config.move.limits()
+        duration = p["duration"] if p["duration"] is not None else math.inf
+        try:
+            track = plan_track(p["signal"], p["function"], p["params"], self.loop.target_m,
+                               limits, d.soft_min_m, d.soft_max_m, duration)  # fmt: skip
+        except PlanningError as exc:
+            raise RpcError(protocol.INVALID_PARAMS, str(exc), {"field": "params"}) from exc
+        t0 = self.t_s + self.period
+        self.loop.track(track.reference, t0)
+        self.motion = "track"
+        self.track_guard = TrackGuard(limits, d.soft_min_m, d.soft_max_m)
+        self.track_end_s = t0 + duration
+        self.stop_reason = None
+        return {"signal": p["signal"], "function": p["function"], "start": t0,
+                "duration": p["duration"]}  # fmt: skip
 
     def _rpc_stop(self, p: dict[str, Any]) -> Any:
-        if self.moving:
-            raise RpcError(
-                protocol.BUSY,
-                "cutting a move short needs re-planning from a moving state (a later issue); "
-                "quickstop stops at once",
-            )
-        return {"state": self.state}
+        """A planned stop; the result says where the reference comes to rest, and when."""
+        if not self.moving:
+            return {"stopped": True, "position": self.loop.target_m, "duration": 0.0}
+        return self._stop("stop requested")
 
     def _rpc_quickstop(self, p: dict[str, Any]) -> Any:
         self.bus.quick_stop()
+        self.motion = "hold"
+        self.track_guard = None
         self.loop.hold(self.loop.x_meas)
         return {"state": "quickstop"}
 
@@ -322,6 +425,8 @@ class Daemon:
         return DEFERRED
 
     def _hold_here(self) -> None:
+        self.motion = "hold"
+        self.track_guard = None
         loop = self.loop
         loop.hold(loop.x_meas)
         loop.cascade.reset()
@@ -342,6 +447,8 @@ class Daemon:
             "reference": loop.x_ref,
             "target": loop.target_m if loop.has_target else None,
             "moving": self.moving,
+            "motion": self.motion,
+            "stop_reason": self.stop_reason,
             "settled": self.settled_since is not None,
             "fault": self._fault(),
             "true_position": cart.x_m if cart is not None else None,  # simulated only

@@ -380,6 +380,7 @@ RANGES: Mapping[str, Range] = MappingProxyType(
         "smax": Range(0.0, 1e6, "m/s^4", low_open=True),
         "rate_hz": Range(0.1, 1e3, "Hz"),
         "timeout": Range(0.0, 3600.0, "s", low_open=True),
+        "duration": Range(0.0, 1e6, "s", low_open=True),
     }
 )
 """Ranges of the numeric parameters (``position`` is a sanity bound: the soft limits are
@@ -470,6 +471,7 @@ SCHEMAS: Mapping[str, Mapping[str, Param]] = MappingProxyType(
                 "signal": _choice(SIGNALS),
                 "function": _choice(FUNCTIONS),
                 "params": _object_param(MAX_REFERENCE_PARAMS),
+                "duration": _number("duration", required=False),
             }
         ),
         "stop": _NONE,
