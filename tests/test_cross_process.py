@@ -1,10 +1,14 @@
 """Across processes: the simulated drives (``dmcd sim-drives``) outlive a killed master.
 
-A python-can-remote server on loopback carries the bus between three processes: the
-server, the simulated drives, and a master that sets them up over SDO, enables them and
-holds a torque through the normal cycle (``dmcd.drives.canopen_backend``). The master is
-killed with SIGKILL; the drives must see its heartbeat vanish and take the torque off
-within the configured heartbeat timeout.
+A python-can-remote server on loopback carries the bus between the server, the simulated
+drives, and a master: ``dmcd run`` itself, killed with SIGKILL in the middle of a move, and
+a scripted master that holds a torque through the normal cycle. The drives must see the
+master's heartbeat vanish and take the torque off within the configured heartbeat timeout.
+
+The remote bus relays every frame through a Python websocket server: a SYNC → TPDO round
+trip takes 0.55 ms (median; p99 1.0 ms, p99.9 2–4 ms, max 10 ms on the 2-core CI VM), so
+``dmcd run`` runs here at 2 ms and tolerates feedback stalls of up to 50 ms
+(``drives.max_missed_feedback=25``); the default gains are stable at 2 ms.
 """
 
 from __future__ import annotations
@@ -16,9 +20,12 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
+
+from tests.test_daemon import Rpc
 
 pytest.importorskip("can_remote")
 
@@ -112,6 +119,67 @@ def test_drives_take_the_torque_off_when_the_master_is_killed(bus_url: str) -> N
         assert all(state != "OPERATION_ENABLED" for state in zero["states"])
     finally:
         for proc in (master, sim):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+            if proc is not None:
+                proc.wait(timeout=10)
+                for stream in (proc.stdout, proc.stderr):
+                    if stream is not None:
+                        stream.close()
+
+
+def test_dmcd_run_killed_mid_move_leaves_the_drives_without_torque(
+    bus_url: str, tmp_path: Path
+) -> None:
+    period = ["--set", "period_s=0.002"]
+    sim = subprocess.Popen(
+        [sys.executable, "-m", "dmcd.cli", "sim-drives", "--channel", bus_url, *period],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+    )  # fmt: skip
+    path = tmp_path / "dmcd.sock"
+    daemon = None
+    try:
+        events(sim, "ready", 20)
+        daemon = subprocess.Popen(
+            [sys.executable, "-m", "dmcd.cli", "run", "--socket", str(path), *period,
+             "--set", "drives.bus=remote", "--set", f"drives.channel={bus_url}",
+             "--set", "drives.rx_timeout_s=0.0018", "--set", "drives.max_missed_feedback=25"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        )  # fmt: skip
+        deadline = time.monotonic() + 30.0
+        while not path.exists():
+            assert daemon.poll() is None, daemon.stderr.read().decode() if daemon.stderr else ""
+            assert time.monotonic() < deadline, "dmcd run did not open its socket in 30 s"
+            time.sleep(0.05)
+        rpc = Rpc(path)
+        try:
+            assert rpc.call("status")["result"]["state"] == "holding"
+            move = rpc.call("move", position=0.05)["result"]
+            assert move["duration"] > 3.0
+            time.sleep(1.5)  # well into the move: cruising
+            status = rpc.call("status")["result"]
+            assert status["state"] == "moving", status
+            assert abs(status["velocity"]) > 0.01, status
+        finally:
+            rpc.close()
+        daemon.send_signal(signal.SIGKILL)
+        killed = time.time()
+        daemon.wait(timeout=10)
+        got = events(sim, "torque_zero", 10)
+        lost = next(e for e in got if e["event"] == "heartbeat_lost")
+        zero = got[-1]
+        print(
+            f"dmcd run SIGKILLed mid-move: heartbeat loss seen "
+            f"{lost['after_last_master_frame_s']:.3f} s, torque zero "
+            f"{zero['after_last_master_frame_s']:.3f} s after the master's last frame "
+            f"({zero['wall'] - killed:.3f} s after the kill; timeout {TIMEOUT_S} s)"
+        )
+        assert 0.0 < lost["after_last_master_frame_s"] <= TIMEOUT_S + 0.1
+        assert zero["after_last_master_frame_s"] <= TIMEOUT_S + 0.1
+        assert zero["wall"] - killed <= TIMEOUT_S + 0.2
+        assert all(state != "OPERATION_ENABLED" for state in zero["states"])
+    finally:
+        for proc in (daemon, sim):
             if proc is not None and proc.poll() is None:
                 proc.kill()
             if proc is not None:
