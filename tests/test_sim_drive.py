@@ -514,6 +514,232 @@ def test_fault_injection_drive_fault_and_reboot(running: RawMaster) -> None:
     assert m.read(1, 0x6410, 6) == 50_000  # the drive's own data is written again
 
 
+def test_fault_injection_drive_fault_frames_and_reset(running: RawMaster) -> None:
+    m = running
+    drive = m.sim.drives[0]
+    drive.raise_fault(0x2310)
+    frames = m.drain()
+    assert [bytes(f.data) for f in _by_cob(frames, 0x81)] == [struct.pack("<HB5x", 0x2310, 0x03)]
+    assert drive.state == State.FAULT and drive.torque_nm == 0.0
+    assert m.read(1, 0x1001) == 0x03  # generic + current
+    m.send(0x201, RPDO1.pack(0x00, 0))
+    m.sync()
+    m.send(0x201, RPDO1.pack(0x80, 0))  # fault reset: rising edge of bit 7
+    frames = m.sync()
+    assert _emcy_codes(frames, 1) == [0x0000]  # error reset
+    assert decode(TPDO1.unpack(_by_cob(m.sync(), 0x181)[0].data)[0]) == State.SWITCH_ON_DISABLED
+
+
+def test_fault_injection_delay_back_to_zero_flushes_in_order(running: RawMaster) -> None:
+    drive = running.sim.drives[0]
+    drive.faults.delay_tpdo_syncs = 2
+    latched = []
+    for _ in range(3):
+        running.sync()
+        latched.append(drive.position_counts)
+    drive.faults.delay_tpdo_syncs = 0
+    frames = running.sync()
+    latched.append(drive.position_counts)
+    # SYNC 1's TPDO went out at SYNC 3; SYNC 2's and 3's now, then the fresh one
+    assert [TPDO1.unpack(f.data)[1] for f in _by_cob(frames, 0x181)] == latched[1:]
+
+
+def test_fault_injection_encoder_offset_wraps_at_int32(running: RawMaster) -> None:
+    drive = running.sim.drives[0]
+    drive.faults.encoder_offset_counts = 1 << 31
+    (pos,) = _positions(running, 1)
+    counts = running.sim.cart.encoder_counts()[0]
+    assert pos == counts - (1 << 31)  # counts + 2**31 wrapped into int32
+    assert pos == running.read(1, 0x6064, signed=True)
+
+
+def test_fault_injection_mute_heartbeat(running: RawMaster) -> None:
+    """The producer heartbeat stops, its schedule runs on; TPDOs and boot-up go on."""
+    m = running
+    drive = m.sim.drives[0]
+    m.write(1, 0x1017, 0, 10, 2)  # from t = t0: beats at t0 + 10 ms, + 20 ms, ...
+    t0 = m.sim.clock.time_s
+
+    def beats_and_tpdos(n: int) -> tuple[list[float], int]:
+        frames = [f for _ in range(n) for f in m.sync()]
+        beats = _by_cob(frames, 0x701)
+        assert all(bytes(f.data) == b"\x05" for f in beats)  # operational
+        return [round(f.timestamp - t0, 6) for f in beats], len(_by_cob(frames, 0x181))
+
+    assert beats_and_tpdos(20) == ([0.01, 0.02], 20)
+    drive.faults.mute_heartbeat = True
+    assert beats_and_tpdos(25) == ([], 25)  # 25 SYNCs, 25 TPDOs, no heartbeat
+    drive.faults.mute_heartbeat = False
+    assert beats_and_tpdos(10) == ([0.05], 10)  # back on the beat
+    drive.faults.mute_heartbeat = True
+    drive.reboot()
+    assert [bytes(f.data) for f in _by_cob(m.drain(), 0x701)] == [b"\x00"]  # boot-up
+
+
+def test_fault_injection_ignored_sdo_write_is_confirmed_but_not_applied(master: RawMaster) -> None:
+    m = master
+    drive = m.sim.drives[0]
+    drive.faults.ignore_sdo_writes = frozenset({(0x1016, 1), (0x1017, 0)})
+    m.write(1, 0x1016, 1, (MASTER_ID << 16) | 100, 4)  # confirmed (0x60)
+    m.write(1, 0x1017, 0, 10, 2)
+    assert m.read(1, 0x1016, 1) == 0 and m.read(1, 0x1017) == 0
+    assert drive.watches == () and drive.hb_period_ns == 0
+    assert drive.ignored_sdo_writes == 2
+    with pytest.raises(SdoAbort) as wrong_length:
+        m.write(1, 0x1017, 0, 10, 4)  # canopen's own checks still apply
+    assert wrong_length.value.code == 0x06070010
+    m.write(1, 0x6007, 0, 2, 2)  # not listed: applied
+    assert drive.abort_option == 2
+    drive.faults.ignore_sdo_writes = frozenset()
+    m.write(1, 0x1017, 0, 10, 2)
+    assert m.read(1, 0x1017) == 10
+
+
+@pytest.mark.parametrize("absolute", [False, True], ids=["incremental", "absolute"])
+def test_reboot_is_a_power_cycle(sim_bus: tuple[str, can.BusABC], absolute: bool) -> None:
+    m = RawMaster(*sim_bus, config=SimDriveConfig(absolute_encoder=absolute))
+    try:
+        m.configure(1)
+        m.write(1, 0x1016, 1, (MASTER_ID << 16) | 50, 4)
+        m.write(1, 0x1017, 0, 10, 2)
+        m.write(1, 0x6007, 0, 3, 2)
+        m.nmt(0x01, 1)
+        for cw in (0x06, 0x07, 0x0F, 0x0F):
+            m.sync()
+            m.send(0x201, RPDO1.pack(cw, 800))
+        for _ in range(20):
+            m.sync()
+        drive = m.sim.drives[0]
+        assert drive.torque_nm > 0.0 and m.sim.cart.encoder_counts()[0] != 0
+        before = drive.position_counts
+
+        drive.reboot()
+        assert [(f.arbitration_id, bytes(f.data)) for f in m.drain()] == [(0x701, b"\x00")]
+        assert drive.torque_nm == 0.0 and drive.nmt_state == 0x7F
+        assert decode(m.read(1, 0x6041)) == State.SWITCH_ON_DISABLED
+        # the object dictionary as on power-up (the EDS defaults)
+        assert m.read(1, 0x1016, 1) == 0 and m.read(1, 0x1017) == 0
+        assert m.read(1, 0x6007) == 1 and m.read(1, 0x6060) == 0
+        assert m.read(1, 0x1A00, 0) == 1 and m.read(1, 0x1800, 2) == 255
+        assert m.read(1, 0x1600, 0) == 1 and m.read(1, 0x1400, 2) == 255
+        assert m.read(1, 0x6064, signed=True) == (before if absolute else 0)
+        # pre-operational: no TPDO on SYNC, RPDOs ignored, and no heartbeat any more
+        m.send(0x201, RPDO1.pack(0x06, 0))
+        frames = [f for _ in range(30) for f in m.sync()]
+        assert not _by_cob(frames, 0x181) and not _by_cob(frames, 0x701)
+        assert drive.ignored_pdos == 1 and drive.state == State.SWITCH_ON_DISABLED
+        now = m.sim.cart.encoder_counts()[0]
+        assert now != before  # the motor coasted on after the torque went off
+        # incremental: counted from 0 where the drive rebooted; absolute: the plant's count
+        assert m.read(1, 0x6064, signed=True) == (now if absolute else now - before)
+        # NMT start alone does not bring TPDO1 back: its default is event-driven
+        m.nmt(0x01, 1)
+        assert not _by_cob(m.sync(), 0x181)
+        m.configure(1)  # the master's set-up, again
+        m.nmt(0x01, 1)
+        assert _by_cob(m.sync(), 0x181)
+    finally:
+        m.close()
+
+
+def test_reset_communication_needs_the_set_up_written_again(running: RawMaster) -> None:
+    """Nothing is stored (the EDS has no 0x1010): NMT reset communication puts the
+    communication area back to the EDS defaults. The CiA 402 state and the torque
+    acting stay; the master must write the PDOs and the heartbeats again."""
+    m = running
+    drive = m.sim.drives[0]
+    m.write(1, 0x1016, 1, (MASTER_ID << 16) | 50, 4)
+    m.write(1, 0x1017, 0, 10, 2)
+    m.write(1, 0x6007, 0, 2, 2)
+    torque = drive.torque_nm
+    frames = m.nmt(0x82, 1)
+    assert [(f.arbitration_id, bytes(f.data)) for f in frames] == [(0x701, b"\x00")]
+    assert drive.state == State.OPERATION_ENABLED and drive.torque_nm == torque
+    assert m.read(1, 0x1016, 1) == 0 and m.read(1, 0x1017) == 0
+    assert m.read(1, 0x1A00, 0) == 1 and m.read(1, 0x1600, 0) == 1
+    assert m.read(1, 0x6007) == 2 and m.read(1, 0x6060) == 10  # application area: kept
+    m.nmt(0x01, 1)
+    frames = [f for _ in range(100) for f in m.sync()]  # the master silent for 100 ms
+    assert not _by_cob(frames, 0x181) and not _by_cob(frames, 0x701)  # no TPDO, no beat
+    assert not _emcy_codes(frames, 1)  # nothing watches the master any more
+    with pytest.raises(SdoAbort):
+        m.configure(1)  # the mode cannot change while Operation enabled...
+    m.write(1, 0x6040, 0, 0x00, 2)  # ...so the set-up starts with the power stage off
+    m.configure(1)
+    m.write(1, 0x1016, 1, (MASTER_ID << 16) | 50, 4)
+    m.write(1, 0x1017, 0, 10, 2)
+    m.nmt(0x01, 1)
+    assert _by_cob(m.sync(), 0x181)
+
+
+@pytest.mark.parametrize(
+    ("kind", "kwargs", "can_id", "data"),
+    [
+        ("bus_off", {}, 0x040, bytes(8)),
+        ("error_passive", {}, 0x204, bytes((0, 0x20, 0, 0, 0, 0, 128, 0))),
+        ("error_passive", {"tx_errors": 0, "rx_errors": 130}, 0x204,
+         bytes((0, 0x10, 0, 0, 0, 0, 0, 130))),
+        ("error_warning", {}, 0x204, bytes((0, 0x08, 0, 0, 0, 0, 96, 0))),
+        ("error_warning", {"tx_errors": 10, "rx_errors": 100}, 0x204,
+         bytes((0, 0x04, 0, 0, 0, 0, 10, 100))),
+        ("error_active", {}, 0x204, bytes((0, 0x40, 0, 0, 0, 0, 0, 0))),
+        ("restarted", {}, 0x100, bytes(8)),
+    ],
+)  # fmt: skip
+def test_injected_error_frames_are_socketcan_error_frames(
+    running: RawMaster, kind: str, kwargs: dict[str, int], can_id: int, data: bytes
+) -> None:
+    m = running
+    sent = m.sim.inject_error_frame(kind, **kwargs)
+    (frame,) = m.drain()
+    assert frame.is_error_frame and not frame.is_extended_id and not frame.is_remote_frame
+    assert (frame.arbitration_id, frame.dlc, bytes(frame.data)) == (can_id, 8, data)
+    assert frame.timestamp == m.sim.clock.time_s and bytes(sent.data) == data
+    assert not m.sim.is_bus_off and _by_cob(m.sync(), 0x181)  # only a frame: the bus works
+    with pytest.raises(ValueError, match="error frame kind"):
+        m.sim.inject_error_frame("bus_of")
+
+
+def test_bus_off_nothing_gets_through_until_bus_on(running: RawMaster) -> None:
+    m = running
+    sim = m.sim
+    drive = sim.drives[0]
+    m.write(1, 0x1016, 1, (MASTER_ID << 16) | 50, 4)
+    m.write(1, 0x1017, 0, 10, 2)
+    m.write(1, 0x6007, 0, 1, 2)  # heartbeat lost: fault
+    m.send(0x700 + MASTER_ID, b"\x05")  # arms the drive's watch
+    m.sync()
+    t0, x0 = sim.clock.time_s, sim.cart.x_m
+
+    sim.bus_off()
+    (frame,) = m.drain()
+    assert frame.is_error_frame and frame.arbitration_id == 0x040
+    assert sim.is_bus_off
+    frames: list[can.Message] = []
+    for _ in range(100):  # 100 ms: the master's SYNCs, heartbeats and RPDOs, all lost
+        m.send(0x700 + MASTER_ID, b"\x05")
+        m.send(0x201, RPDO1.pack(0x0F, 800))
+        frames += m.sync()
+    m.send(0x601, struct.pack("<BHB4x", 0x40, 0x1000, 0))
+    frames += m.drain()
+    assert frames == []  # no TPDO, heartbeat, EMCY or SDO answer
+    assert sim.lost_frames == 301  # 100 × (heartbeat, RPDO, SYNC) + the SDO request
+    assert sim.network.frames_lost == 10 + 1  # the drive's 10 heartbeats and its EMCY
+    assert sim.clock.time_s == pytest.approx(t0 + 0.1)  # the drives' clocks ran on
+    assert sim.cart.x_m != x0  # so did the plant, under the last torque, until...
+    assert drive.state == State.FAULT and drive.torque_nm == 0.0  # ...the watch fired
+
+    sim.bus_on()
+    (frame,) = m.drain()
+    assert frame.is_error_frame and frame.arbitration_id == 0x100  # restarted
+    frames = m.sync()
+    assert decode(TPDO1.unpack(_by_cob(frames, 0x181)[0].data)[0]) == State.FAULT
+    assert m.read(1, 0x603F) == 0x8130  # what the lost EMCY said
+    m.write(1, 0x6040, 0, 0x00, 2)
+    m.write(1, 0x6040, 0, 0x80, 2)
+    assert decode(m.read(1, 0x6041)) == State.FAULT  # refused until reset communication
+
+
 # ---------------------------------------------------------------- malformed frames
 
 

@@ -1,12 +1,22 @@
 """The master's side of one EPOS3: set-up over SDO before the cycle, PDO codecs in it.
 
 Set-up (``configure``) runs once, each step with a timeout and an error that names the
-node and the step: NMT pre-operational → identity → every PDO disabled → TPDO1
+node and the step: NMT pre-operational → identity → power stage off (controlword
+0x0000 "disable voltage", so that a drive found enabled, e.g. after an NMT reset
+communication, drops its torque and accepts the mode) → every PDO disabled → TPDO1
 (statusword, position actual, torque or current actual) on every SYNC → RPDO1
-(controlword, target torque or current) synchronous → heartbeat consumer watching the
-master and the abort-connection option → mode (CST 10 or maxon current −3) → torque
-limits → read-back → NMT operational. CiA 402 enabling then happens in the cycle,
-through the RPDO's controlword (``dmcd.drives.canopen_backend``).
+(controlword, target torque or current) synchronous → drive-side protection (heartbeat
+consumer 0x1016:1 watching the master, producer heartbeat 0x1017, abort-connection
+option 0x6007) → mode (CST 10 or maxon current −3) → torque limits → read-back → NMT
+operational. CiA 402 enabling then happens in the cycle, through the RPDO's controlword
+(``dmcd.drives.canopen_backend``).
+
+The read-back reads every object the set-up wrote (its last value) over SDO, and the
+mode display 0x6061: a drive that acknowledges a write without applying it (a firmware
+that clamps or ignores it, a stored value that wins) is caught before the cycle starts,
+above all for the protection objects, whose loss would only show the day the master
+dies. A mismatch raises ``DriveSetupError`` naming the node, the object (index:sub and
+its EDS name), the value written and the value read.
 
 In the cycle only the precompiled ``struct`` codecs below touch the frames.
 """
@@ -74,11 +84,16 @@ def _u32(value: int) -> bytes:
 
 
 class _Sdo:
-    """SDO access that turns every failure into a DriveSetupError naming node and step."""
+    """SDO access that turns every failure into a DriveSetupError naming node and step.
+
+    ``written`` keeps the last value written to each object (in the order of the first
+    write), for the read-back.
+    """
 
     def __init__(self, node: canopen.RemoteNode) -> None:
         self.node = node
         self.step = ""
+        self.written: dict[tuple[int, int], tuple[str, int]] = {}
 
     def _fail(self, what: str, exc: BaseException) -> DriveSetupError:
         return DriveSetupError(
@@ -97,6 +112,53 @@ class _Sdo:
             self.node.sdo.download(index, sub, struct.pack(fmt, value))
         except (canopen.SdoAbortedError, canopen.SdoCommunicationError, struct.error) as exc:
             raise self._fail(f"writing 0x{index:04X}:{sub} = {value}", exc) from exc
+        self.written[(index, sub)] = (fmt, value)
+
+
+def object_name(od: canopen.ObjectDictionary, index: int, sub: int) -> str:
+    """The EDS name of ``index:sub`` ("Consumer heartbeat time 1", "Transmit PDO 1
+    mapping, Mapped object 2"); ``"?"`` when the dictionary does not have it."""
+    if index not in od:
+        return "?"
+    obj: Any = od[index]
+    if isinstance(obj, canopen.objectdictionary.ODVariable):
+        return str(obj.name)
+    if sub not in obj:
+        return f"{obj.name}, sub {sub}"
+    name = str(obj[sub].name)
+    return name if name.startswith(obj.name) else f"{obj.name}, {name}"
+
+
+def show_value(index: int, fmt: str, value: int) -> str:
+    """A value as the read-back reports it: unsigned 32-bit ones in hex, a heartbeat
+    consumer entry decoded (producer node, timeout), the others in decimal."""
+    if fmt != "<I":
+        return str(value)
+    text = f"0x{value:08X}"
+    if index == 0x1016:
+        text += f" (node {(value >> 16) & 0xFF}, {value & 0xFFFF} ms)"
+    return text
+
+
+def read_back(
+    sdo: _Sdo, od: canopen.ObjectDictionary, extra: tuple[tuple[int, int, str, int, str], ...]
+) -> None:
+    """Read every object written (its last value) and the ``extra`` checks back; one
+    ``DriveSetupError`` lists every mismatch (node, index:sub, EDS name, wrote, read)."""
+    checks = [(i, s, f, v, "") for (i, s), (f, v) in sdo.written.items()]
+    checks.extend(extra)
+    wrong = []
+    for index, sub, fmt, want, note in checks:
+        got = sdo.read(index, sub, fmt)
+        if got != want:
+            wrote = f"wrote {show_value(index, fmt, want)}{note}"
+            wrong.append(
+                f"0x{index:04X}:{sub} {object_name(od, index, sub)}: {wrote}, "
+                f"read {show_value(index, fmt, got)}"
+            )
+    if wrong:
+        many = f" {len(wrong)} objects differ:" if len(wrong) > 1 else ""
+        raise DriveSetupError(f"node {sdo.node.id}: read-back:{many} " + "; ".join(wrong))
 
 
 def _map_pdo(sdo: _Sdo, comm: int, mapping: int, cob_id: int, entries: tuple[int, ...]) -> None:
@@ -116,7 +178,14 @@ def configure(
     setup: Epos3Setup,
     progress: Callable[[str], None] | None = None,
 ) -> canopen.RemoteNode:
-    """Configure one drive over SDO (blocking; before the cycle). Returns its RemoteNode."""
+    """Configure one drive over SDO (blocking; before the cycle). Returns its RemoteNode.
+
+    Every object written is read back before NMT operational (see the module docstring);
+    the protection objects are 0x1016:1 = master node id << 16 | heartbeat timeout ms,
+    0x1017 = the drive's heartbeat period (ms) and 0x6007 = the abort-connection option.
+    Nothing is stored (0x1010): after a power cycle, NMT reset node or reset
+    communication the drive is back on its power-on values and must be set up again.
+    """
     node = canopen.RemoteNode(setup.node_id, od)
     network.add_node(node)
     node.sdo.RESPONSE_TIMEOUT = setup.sdo_timeout_s
@@ -141,6 +210,8 @@ def configure(
         raise DriveSetupError(
             f"node {nid}: identity check: device type 0x{device:08X} is not a CiA 402 drive"
         )
+    step("power stage off (controlword: disable voltage)")
+    sdo.write(0x6040, 0, "<H", 0x0000)
     step("disable every PDO")
     for comm in (0x1400, 0x1401, 0x1402, 0x1403, 0x1800, 0x1801, 0x1802, 0x1803):
         cob = sdo.read(comm, 1, "<I")
@@ -149,11 +220,10 @@ def configure(
     _map_pdo(sdo, 0x1800, 0x1A00, COB_TPDO1 + nid, TPDO1_MAP[setup.mode])
     step("RPDO1: controlword, target torque/current, synchronous")
     _map_pdo(sdo, 0x1400, 0x1600, COB_RPDO1 + nid, RPDO1_MAP[setup.mode])
-    step("heartbeat consumer and abort-connection option")
-    consumer = (setup.master_node_id << 16) | setup.heartbeat_timeout_ms
-    sdo.write(0x1016, 1, "<I", consumer)
-    sdo.write(0x6007, 0, "<h", ABORT_OPTION[setup.abort_connection])
+    step("drive-side protection: heartbeat consumer, producer heartbeat, abort connection")
+    sdo.write(0x1016, 1, "<I", (setup.master_node_id << 16) | setup.heartbeat_timeout_ms)
     sdo.write(0x1017, 0, "<H", setup.drive_heartbeat_ms)
+    sdo.write(0x6007, 0, "<h", ABORT_OPTION[setup.abort_connection])
     step("mode of operation")
     mode = MODE_CST if setup.mode == "cst" else MODE_CURRENT
     sdo.write(0x6060, 0, "<b", mode)
@@ -163,23 +233,7 @@ def configure(
     if setup.mode == "current":  # an EPOS limits current mode by its output current limit
         sdo.write(0x6410, 2, "<H", setup.current_limit_ma)
     step("read-back")
-    checks = (
-        (0x6061, 0, "<b", mode, "mode of operation display"),
-        (0x1016, 1, "<I", consumer, "heartbeat consumer"),
-        (0x6007, 0, "<h", ABORT_OPTION[setup.abort_connection], "abort connection option"),
-        (0x6072, 0, "<H", setup.max_torque_permille, "max torque"),
-        (0x6076, 0, "<I", setup.rated_torque_mnm, "motor rated torque (mNm)"),
-        (0x1A00, 1, "<I", TPDO1_MAP[setup.mode][0], "TPDO1 entry 1"),
-        (0x1600, 2, "<I", RPDO1_MAP[setup.mode][1], "RPDO1 entry 2"),
-        (0x1A00, 0, "<B", len(TPDO1_MAP[setup.mode]), "TPDO1 mapping"),
-        (0x1600, 0, "<B", len(RPDO1_MAP[setup.mode]), "RPDO1 mapping"),
-    )
-    for index, sub, fmt, want, what in checks:
-        got = sdo.read(index, sub, fmt)
-        if got != want:
-            raise DriveSetupError(
-                f"node {nid}: read-back: {what} 0x{index:04X}:{sub} is {got}, wrote {want}"
-            )
+    read_back(sdo, od, ((0x6061, 0, "<b", mode, " to 0x6060"),))
     step("NMT operational")
     node.nmt.state = "OPERATIONAL"
     return node

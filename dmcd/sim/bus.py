@@ -51,7 +51,9 @@ class SimNetwork(canopen.Network):
     """A canopen Network that is never ``connect()``-ed: no Notifier thread of canopen's.
 
     Whoever owns it feeds received frames to ``notify``; ``send_message`` (used by
-    canopen's SDO server) stamps the frame with simulated time.
+    canopen's SDO server) stamps the frame with simulated time. While ``bus_off`` is set
+    (``SimulatedCart.bus_off``) every frame the drives send is dropped and counted in
+    ``frames_lost``: the bus is dead.
     """
 
     def __init__(self, bus: can.BusABC, clock: SimClock) -> None:
@@ -59,6 +61,8 @@ class SimNetwork(canopen.Network):
         self._bus = bus
         self.clock = clock
         self.frames_sent = 0
+        self.frames_lost = 0
+        self.bus_off = False
         # canopen's LSS master listens for LSS responses; a slave simulation has no use
         # for it, and a frame on that COB-ID should count as unknown.
         self.unsubscribe(self.lss.LSS_RX_COBID)
@@ -68,7 +72,10 @@ class SimNetwork(canopen.Network):
         self.send_stamped(can_id, bytes(data), remote)
 
     def send_stamped(self, can_id: int, data: bytes, remote: bool = False) -> None:
-        """Send one 11-bit frame stamped with simulated time."""
+        """Send one 11-bit frame stamped with simulated time (dropped while bus-off)."""
+        if self.bus_off:
+            self.frames_lost += 1
+            return
         self.frames_sent += 1
         self._bus.send(
             can.Message(

@@ -13,7 +13,13 @@ nothing, each later one advances simulated time by one period):
 So a torque written after SYNC k acts on the plant over [t_{k+1}, t_{k+2}], exactly as
 ``dmcd.drives.direct.DirectDrives`` with ``delay_cycles=1``. An RPDO of type 254/255
 applies at once: it acts over the period in which it arrived (like ``delay_cycles=0``).
-Time advances only on a SYNC that some drive sees in NMT pre-operational or operational.
+Time advances only on a SYNC that some drive sees in NMT pre-operational or operational
+(or, while the bus is off, on every SYNC the master sends: see ``bus_off``).
+
+Bus faults (python-can's virtual bus has none of its own): ``inject_error_frame`` puts
+one error frame on the bus as Linux SocketCAN delivers it to the master, and
+``bus_off`` / ``bus_on`` kill and revive the bus. Drive faults are per drive:
+``sim.drives[i].faults`` (``dmcd.sim.config.Faults``), ``raise_fault``, ``reboot``.
 """
 
 from __future__ import annotations
@@ -32,6 +38,22 @@ from dmcd.sim.epos3 import SimulatedEpos3
 
 logger = logging.getLogger(__name__)
 
+# Linux SocketCAN error frames, include/uapi/linux/can/error.h: the error class goes in
+# the CAN id (python-can: ``arbitration_id``, ``is_error_frame=True``, the kernel's
+# CAN_ERR_FLAG 0x20000000 stripped, ``is_extended_id`` False) and the details in the
+# CAN_ERR_DLC = 8 data bytes.
+CAN_ERR_CRTL = 0x00000004  # controller problems, data[1]
+CAN_ERR_BUSOFF = 0x00000040  # bus off
+CAN_ERR_RESTARTED = 0x00000100  # controller restarted (after bus-off)
+CAN_ERR_CNT = 0x00000200  # TX error counter in data[6], RX error counter in data[7]
+CAN_ERR_CRTL_RX_WARNING = 0x04  # data[1]: reached warning level for RX errors (>= 96)
+CAN_ERR_CRTL_TX_WARNING = 0x08  # data[1]: reached warning level for TX errors (>= 96)
+CAN_ERR_CRTL_RX_PASSIVE = 0x10  # data[1]: reached error passive status RX (> 127)
+CAN_ERR_CRTL_TX_PASSIVE = 0x20  # data[1]: reached error passive status TX (> 127)
+CAN_ERR_CRTL_ACTIVE = 0x40  # data[1]: recovered to error active state
+ERROR_FRAME_KINDS = ("bus_off", "error_passive", "error_warning", "error_active", "restarted")
+_DEFAULT_TX_ERRORS = {"error_passive": 128, "error_warning": 96}
+
 THREAD_POLL_S = 0.005
 """recv timeout of the background pump (s): how fast ``stop_thread`` is noticed."""
 
@@ -44,7 +66,8 @@ class SimulatedCart:
     made with ``preserve_timestamps=True``. Counters (never exceptions) for what the
     simulation refuses: ``unknown_frames`` (no one listens on that COB-ID),
     ``ignored_frames`` (remote, error or 29-bit frames), ``malformed_frames`` (wrong
-    length: SYNC, NMT; the drives count their own), ``handler_errors``.
+    length: SYNC, NMT; the drives count their own), ``handler_errors``, ``lost_frames``
+    (arrived while the bus was off).
     """
 
     def __init__(
@@ -69,6 +92,7 @@ class SimulatedCart:
         self.malformed_frames = 0
         self.handler_errors = 0
         self.ignored_syncs = 0
+        self.lost_frames = 0  # received while the bus was off: never seen by a drive
         self._started = False
         self._sync_cobs: tuple[int, ...] = ()
         self._ready = False
@@ -89,7 +113,7 @@ class SimulatedCart:
         self._resubscribe_sync()
         counts = self.cart.encoder_counts()
         for drive, c in zip(self.drives, counts, strict=True):
-            drive.position_counts = c
+            drive.latch_encoder(c)
 
     # ------------------------------------------------------------------ dispatch
 
@@ -138,6 +162,12 @@ class SimulatedCart:
 
     def _dispatch(self, msg: can.Message) -> None:
         self.frames_received += 1
+        if self.network.bus_off:
+            self.lost_frames += 1
+            if (not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id)
+                    and msg.arbitration_id in self._sync_cobs and len(msg.data) <= 1):  # fmt: skip
+                self.idle_tick()  # the master's SYNC never arrives, but time passes
+            return
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             self.ignored_frames += 1
             return
@@ -151,6 +181,95 @@ class SimulatedCart:
         except Exception:  # a frame must never stop the simulation; count and log it
             self.handler_errors += 1
             logger.exception("simulated drives: handler failed on COB-ID 0x%03X", cob)
+
+    # ------------------------------------------------------------------ bus faults
+
+    def inject_error_frame(
+        self, kind: str, *, tx_errors: int | None = None, rx_errors: int = 0
+    ) -> can.Message:
+        """Put one error frame on the bus as SocketCAN would deliver it to the master.
+
+        Only the frame: the bus keeps working (``bus_off`` also kills it). On Linux the
+        master's own CAN controller reports its error state this way (python-can
+        receives error frames by default: it sets CAN_RAW_ERR_FILTER to all classes);
+        here the simulation sends it. ``is_error_frame`` True, 11-bit id = the class
+        bits, 8 data bytes, stamped with simulated time:
+
+        - ``"bus_off"``: id CAN_ERR_BUSOFF 0x040, data all 0;
+        - ``"error_passive"``: id CAN_ERR_CRTL | CAN_ERR_CNT 0x204, data[1]
+          CAN_ERR_CRTL_TX_PASSIVE 0x20 (RX_PASSIVE 0x10 if ``rx_errors`` > ``tx_errors``),
+          data[6] = ``tx_errors`` (default 128), data[7] = ``rx_errors``;
+        - ``"error_warning"``: id 0x204, data[1] CAN_ERR_CRTL_TX_WARNING 0x08 (RX 0x04),
+          counters as above (default tx 96);
+        - ``"error_active"``: id 0x204, data[1] CAN_ERR_CRTL_ACTIVE 0x40 (recovered);
+        - ``"restarted"``: id CAN_ERR_RESTARTED 0x100, data all 0 (the kernel's report
+          after ``ip link set can0 type can restart`` or ``restart-ms``).
+
+        Older kernels and some drivers fill data[6]/[7] without CAN_ERR_CNT: a master
+        should test the class bits it needs (``arbitration_id & 0x040``, ``& 0x004`` with
+        data[1]), not the exact id.
+        """
+        if kind not in ERROR_FRAME_KINDS:
+            raise ValueError(f"error frame kind must be one of {ERROR_FRAME_KINDS}, got {kind!r}")
+        tx = _DEFAULT_TX_ERRORS.get(kind, 0) if tx_errors is None else tx_errors
+        if not (0 <= tx <= 255 and 0 <= rx_errors <= 255):
+            raise ValueError(f"error counters must be in 0..255, got tx {tx}, rx {rx_errors}")
+        data = bytearray(8)
+        if kind == "bus_off":
+            can_id = CAN_ERR_BUSOFF
+        elif kind == "restarted":
+            can_id = CAN_ERR_RESTARTED
+        else:
+            can_id = CAN_ERR_CRTL | CAN_ERR_CNT
+            rx_side = rx_errors > tx
+            if kind == "error_passive":
+                data[1] = CAN_ERR_CRTL_RX_PASSIVE if rx_side else CAN_ERR_CRTL_TX_PASSIVE
+            elif kind == "error_warning":
+                data[1] = CAN_ERR_CRTL_RX_WARNING if rx_side else CAN_ERR_CRTL_TX_WARNING
+            else:
+                data[1] = CAN_ERR_CRTL_ACTIVE
+            data[6], data[7] = tx, rx_errors
+        msg = can.Message(
+            timestamp=self.clock.time_s, arbitration_id=can_id, is_extended_id=False,
+            is_error_frame=True, data=bytes(data),
+        )  # fmt: skip
+        self.bus.send(msg)
+        return msg
+
+    @property
+    def is_bus_off(self) -> bool:
+        """Is the bus dead (between ``bus_off`` and ``bus_on``)?"""
+        return self.network.bus_off
+
+    def bus_off(self) -> None:
+        """The bus dies: the ``"bus_off"`` error frame goes to the master, then nothing.
+
+        Until ``bus_on``: no drive receives anything (frames are counted in
+        ``lost_frames``; an RPDO already received stays pending) and nothing a drive
+        sends reaches the bus (counted in ``network.frames_lost``): no TPDO, heartbeat,
+        EMCY or SDO answer. The drives run on by their own clocks: each SYNC the master
+        sends is taken as one period passing (``idle_tick``), so the plant moves under
+        the last torques and the heartbeat consumers time out on the master's missing
+        heartbeat and apply 0x6007 (their EMCY 0x8130 is lost too).
+
+        What a real bus-off looks like from the master: SocketCAN delivers an error
+        frame with CAN_ERR_BUSOFF (0x040), then nothing is received; the controller
+        stays off until restarted (``restart-ms``, or ``ip link set can0 type can
+        restart``), and meanwhile ``bus.send`` may fail with ``can.CanOperationError``
+        (the transmit queue fills: ENOBUFS). On the virtual bus sends simply vanish.
+        The drives' own controllers may go bus-off too (EPOS EMCY 0x81FD, 0x8120 CAN
+        passive, CANOPEN.md "EMCY codes"); the sim does not model that.
+        """
+        self.inject_error_frame("bus_off")
+        self.network.bus_off = True
+
+    def bus_on(self) -> None:
+        """The bus is back: a ``"restarted"`` error frame (CAN_ERR_RESTARTED 0x100) goes
+        to the master, and from then on the drives hear and speak as before (in whatever
+        state the bus-off left them: e.g. FAULT after a heartbeat timeout, with fault
+        reset blocked until NMT reset communication)."""
+        self.network.bus_off = False
+        self.inject_error_frame("restarted")
 
     # ------------------------------------------------------------------ pumping
 
@@ -171,6 +290,14 @@ class SimulatedCart:
         counts_a, counts_b = cart.encoder_counts()
         a.latch_and_transmit(-1, counts_a, cart.w_a_m_s)
         b.latch_and_transmit(-1, counts_b, cart.w_b_m_s)
+
+    def between_cycles(self) -> int:
+        """The master is about to send its next SYNC (lockstep): what is waiting is
+        processed, and late TPDOs that are due go out first (``release_late_tpdos``)."""
+        n = self.pump()
+        for drive in self.drives:
+            drive.release_late_tpdos()
+        return n
 
     def pump(self) -> int:
         """Process every frame waiting on the bus, in this thread; returns how many."""

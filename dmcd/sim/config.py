@@ -58,6 +58,10 @@ class SimDriveConfig:
 
     ``rated_torque_nm`` goes to 0x6076 (mN·m) and ``torque_constant_nm_per_a`` to
     0x6410:6 (µN·m/A) at every reset; 0x1018 gets the identity (serial = base + node id).
+    ``absolute_encoder``: False (an incremental encoder, 0x2210:01 pulses per turn) makes
+    position actual restart from 0 at a power cycle / NMT reset node, as an EPOS with an
+    incremental encoder does; True keeps it on the plant's count (e.g. an SSI encoder).
+    At start-up the count is the plant's either way (the cart starts "homed").
     """
 
     rated_torque_nm: float = 0.25
@@ -69,6 +73,7 @@ class SimDriveConfig:
     product_code: int = 0x64400000  # the EPOS3 70/10 of the seed's cart
     revision: int = 0x00010000
     serial_base: int = 0x1000_0000
+    absolute_encoder: bool = False
 
     def __post_init__(self) -> None:
         for name in ("rated_torque_nm", "torque_constant_nm_per_a", "overcurrent_torque_nm",
@@ -97,16 +102,54 @@ class SimDriveConfig:
 class Faults:
     """Fault injection (for the reliability tests); set the fields at any time.
 
-    ``drop_tpdos``: the next N TPDO frames are not sent (counts down). ``delay_tpdo_syncs``:
-    each TPDO goes out N SYNCs late, with its stale data. ``freeze_encoder``: position
-    actual keeps its last latched value. ``encoder_offset_counts``: added to the encoder
-    (``SimulatedEpos3.jump_encoder`` adds to it: a lost-count event).
+    Each field says what the simulated drive does, what a real EPOS3 does in that case,
+    and what the master sees. "CANOPEN.md" is /work/shared/CANOPEN.md. None of them is
+    cleared by ``reboot()`` or an NMT reset: they are the test's, not the drive's.
+
+    ``drop_tpdos`` (int, counts down): the next N TPDO frames due are not sent (counted in
+    ``SimulatedEpos3.dropped_tpdos``). A real drive loses a TPDO when it missed the SYNC
+    (a corrupted frame is retransmitted by the CAN controller itself, so loss is rare) or
+    the master's receive queue overflowed. The master sees a cycle without that TPDO.
+
+    ``delay_tpdo_syncs`` (int): each TPDO goes out N SYNCs late, with the data latched at
+    its own SYNC (stale); back to 0, the queued ones go out at the next SYNC, before the
+    fresh one. A real drive's TPDO is late when it waits behind other frames in
+    arbitration (CANOPEN.md, "Bus budget") or the drive is overloaded (maxon EMCY 0xFF0B).
+    The master sees it after its receive deadline, i.e. in a later cycle.
+
+    ``freeze_encoder`` (bool): position actual 0x6064 keeps its last latched value while
+    the motor moves. A real EPOS notices a broken *differential* encoder line and raises
+    EMCY 0x7320 (position sensor, CANOPEN.md "EMCY codes"); a frozen count it does not
+    notice, and neither does the sim: the master must (torque applied, no motion; the
+    two motors of the cart disagree).
+
+    ``encoder_offset_counts`` (int): added to the encoder before the int32 wrap
+    (``SimulatedEpos3.jump_encoder`` adds to it: lost counts). Undetectable by a drive;
+    the master sees a step in one motor's position, the two motors disagreeing.
+
+    ``mute_heartbeat`` (bool): the drive's producer heartbeat (0x700 + node, 1 byte NMT
+    state, every 0x1017 ms, CANOPEN.md "CiA 301 essentials") is not sent; its schedule
+    runs on, so clearing the field resumes it on the beat. TPDOs, EMCY and SDO answers
+    go on, and the boot-up frame of a reset is still sent (it is a separate message). A
+    real drive stops its heartbeat when 0x1017 is 0 (the EDS default: after a reset
+    communication, reset node or power cycle without stored parameters) or when it is
+    dead. The master sees no frame on 0x700 + node for longer than its own timeout for
+    that drive (e.g. 1.5 × the 0x1017 it wrote): "drive heartbeat lost".
+
+    ``ignore_sdo_writes`` (frozenset of (index, sub)): an SDO download to one of these
+    objects is answered with a normal download confirmation (0x60) but neither stored
+    nor acted upon; canopen's own checks (object exists, writable, length) still abort
+    as usual. A real drive does this with a value it clamps silently, or a write a
+    state or a stored parameter overrides. The master sees it only by reading back
+    (``dmcd.drives.epos3.configure`` does).
     """
 
     drop_tpdos: int = 0
     delay_tpdo_syncs: int = 0
     freeze_encoder: bool = False
     encoder_offset_counts: int = 0
+    mute_heartbeat: bool = False
+    ignore_sdo_writes: frozenset[tuple[int, int]] = frozenset()
 
 
 @dataclass(slots=True, eq=False)

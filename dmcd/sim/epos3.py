@@ -19,7 +19,20 @@ Where the drive's behaviour is a choice, it is this:
 - NMT pre-operational and stopped only stop the PDOs (CiA 301): the power stage keeps
   its last torque;
 - after a heartbeat timeout, fault reset is refused until NMT reset communication (an
-  EPOS does the same);
+  EPOS does the same, CANOPEN.md "EMCY codes");
+- NMT reset communication (0x82) puts the communication area 0x1000-0x1FFF back to its
+  power-on values. CiA 301 makes those the *stored* values (0x1010 "store parameters")
+  where there are any; this EDS has no 0x1010, so the sim has nothing stored and they
+  are the EDS defaults: heartbeat consumer 0x1016 off, producer heartbeat 0x1017 = 0, PDO
+  communication and mapping as on power-up. The master must write them again (run its
+  whole set-up). 0x6000+ objects (0x6007, 0x6060, 0x6072, 0x6076...), the CiA 402 state
+  and the torque acting are untouched; the errors are cleared unless in FAULT. A real
+  EPOS whose parameters were saved (EPOS Studio "save all", 0x1010) comes back with the
+  saved values instead: whatever they are, the master's read-back is what tells;
+- NMT reset node (0x81) and ``reboot()`` (a power cycle): every object to its power-on
+  value, CiA 402 through NOT_READY_TO_SWITCH_ON to SWITCH_ON_DISABLED, torque 0, errors
+  cleared, boot-up frame, pre-operational; with an incremental encoder
+  (``SimDriveConfig.absolute_encoder`` False) position actual restarts from 0 there;
 - a following-error check (0x8611) needs a position demand, which torque modes do not
   have: the master supervises it; ``raise_fault(0x8611)`` simulates one.
 """
@@ -98,6 +111,7 @@ class SimulatedEpos3:
         self.ignored_pdos = 0
         self.dropped_tpdos = 0
         self.refused_rpdo_writes = 0
+        self.ignored_sdo_writes = 0  # dropped by Faults.ignore_sdo_writes
         # Live state.
         self.state = State.NOT_READY_TO_SWITCH_ON
         self.nmt_state = NMT_BOOT
@@ -114,6 +128,8 @@ class SimulatedEpos3:
         self.error_code = 0
         self.history: list[int] = []
         self.torque_nm = 0.0
+        self._encoder_raw = 0  # counts + injected offset at the last latch
+        self._encoder_home = 0  # subtracted: the raw count at the last power-up
         self.limited = False
         self.fault_reset_blocked = False
         self.speed_m_s = 0.0
@@ -150,8 +166,7 @@ class SimulatedEpos3:
         now = self.clock.time_ns
         faults = self.faults
         if not faults.freeze_encoder:
-            c = counts + faults.encoder_offset_counts
-            self.position_counts = ((c + 0x80000000) & 0xFFFFFFFF) - 0x80000000
+            self.latch_encoder(counts)
         self.speed_m_s = speed_m_s
         self.velocity_rpm = _clamp(round(speed_m_s * self._rpm_per_m_s), _I32_MIN, _I32_MAX)
         for watch in self.watches:
@@ -162,10 +177,19 @@ class SimulatedEpos3:
         if self.nmt_state == NMT_OPERATIONAL and sync_cob == self.sync_cob:
             self._transmit_tpdos()
         if self.hb_period_ns and now >= self.hb_next_ns:
-            self._send(0x700 + self.node_id, _HB_STATE[self.nmt_state])
+            if not faults.mute_heartbeat:
+                self._send(0x700 + self.node_id, _HB_STATE[self.nmt_state])
             self.hb_next_ns += self.hb_period_ns
             if self.hb_next_ns <= now:  # a period shorter than the heartbeat: no burst
                 self.hb_next_ns = now + self.hb_period_ns
+
+    def latch_encoder(self, counts: int) -> None:
+        """Position actual from the motor's encoder count (the plant's): injected offset
+        added, the count at the last power-up subtracted, wrapped to int32."""
+        raw = counts + self.faults.encoder_offset_counts
+        self._encoder_raw = raw
+        c = raw - self._encoder_home
+        self.position_counts = ((c + 0x80000000) & 0xFFFFFFFF) - 0x80000000
 
     def apply_sync_rpdos(self, sync_cob: int) -> None:
         """Phase 3 of a SYNC: the synchronous RPDOs received since the last SYNC take effect."""
@@ -181,6 +205,16 @@ class SimulatedEpos3:
                 applied = True
         if applied:
             self.update_torque()
+
+    def release_late_tpdos(self) -> None:
+        """Between two SYNCs: the delayed TPDOs due by the next SYNC go out now, so that
+        a master sees them before it sends that SYNC, late (a real late frame arrives
+        after the master's receive deadline, not in step with its next SYNC)."""
+        delayed = self._delayed
+        due = self.clock.syncs + 1
+        while delayed and delayed[0][0] <= due:
+            _, cob, payload = delayed.popleft()
+            self._send(cob, payload)
 
     def _transmit_tpdos(self) -> None:
         faults = self.faults
@@ -390,7 +424,10 @@ class SimulatedEpos3:
 
     def reset(self, *, application: bool) -> None:
         """NMT reset node (``application``) or reset communication: objects back to their
-        defaults (all, or 0x1000-0x1FFF), boot-up frame, then pre-operational."""
+        power-on values (all, or 0x1000-0x1FFF; nothing is stored, so the EDS defaults),
+        boot-up frame (0x700 + node, [0x00]), then pre-operational. Reset node also
+        restarts the CiA 402 machine (SWITCH_ON_DISABLED, torque 0, errors cleared) and,
+        with an incremental encoder, position actual from 0. See the module docstring."""
         self.nmt_state = NMT_BOOT
         self._delayed.clear()
         self.fault_reset_blocked = False
@@ -405,6 +442,9 @@ class SimulatedEpos3:
             self.state = State.NOT_READY_TO_SWITCH_ON
             self._refresh_statusword()
             self.torque_nm = 0.0
+            if not self.config.absolute_encoder:  # an incremental count starts at 0
+                self._encoder_home = self._encoder_raw
+                self.position_counts = 0
         self.glue.reset_objects(application=application)
         self._send(0x700 + self.node_id, _HB_STATE[NMT_BOOT])
         self.nmt_state = NMT_PRE_OPERATIONAL
@@ -420,7 +460,15 @@ class SimulatedEpos3:
             self._on_sync_cob_change()
 
     def raise_fault(self, code: int = EMCY_GENERIC) -> None:
-        """Fault injection: a drive fault with this EMCY code (→ FAULT, torque off)."""
+        """Fault injection: a drive fault with this EMCY code, as a real EPOS reports one.
+
+        At once: error register 0x1001 (bits of the code's group, bit 0 always), error
+        code 0x603F, history 0x1003 (newest first), an EMCY frame on 0x080 + node (code
+        u16 LE, error register u8, 5 zero bytes, CANOPEN.md "CiA 301 essentials"), CiA
+        402 FAULT and torque 0 (the fault reaction is instantaneous here). The master
+        sees the EMCY, then the statusword in FAULT (mask 0x4F = 0x08) in the next TPDO.
+        Fault reset (0x00 then 0x80) clears it and sends EMCY code 0 ("error reset").
+        """
         self.error(code, fault=True)
 
     def jump_encoder(self, counts: int) -> None:
@@ -428,7 +476,19 @@ class SimulatedEpos3:
         self.faults.encoder_offset_counts += counts
 
     def reboot(self) -> None:
-        """Fault injection: a power cycle (boot-up, pre-operational, every object reset)."""
+        """Fault injection: a power cycle, i.e. exactly NMT reset node (0x81).
+
+        At once: every object back to its power-on value (the EDS defaults: PDO
+        communication and mapping, heartbeat consumer 0x1016 off, producer 0x1017 = 0,
+        abort option 0x6007 = 1, mode 0x6060 = 0, ...); CiA 402 NOT_READY_TO_SWITCH_ON →
+        SWITCH_ON_DISABLED; torque 0; errors, history and the heartbeat-loss fault-reset
+        block cleared; position actual from 0 unless ``config.absolute_encoder``; the
+        boot-up frame (COB-ID 0x700 + node, data [0x00]) sent; NMT pre-operational, so
+        no TPDO answers a SYNC and RPDOs are ignored until NMT start (0x01) -- and then
+        only the EDS default PDOs exist (their TPDO1 is event-driven: none on SYNC). The
+        fault-injection settings (``faults``) are kept. A real drive is silent for a
+        while (seconds) before its boot-up; here there is no such gap.
+        """
         self.reset(application=True)
 
     def detach(self) -> None:

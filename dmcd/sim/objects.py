@@ -12,7 +12,10 @@ stores the value, so a callback stores it itself first when it must rebuild from
 ``NmtSlave`` would start a heartbeat *thread* (``network.send_periodic``) on a 0x1017
 write, so its ``start_heartbeat`` is replaced by a no-op; the NMT and SDO handlers that
 ``Network.add_node`` subscribes are replaced by ours (NMT comes from ``SimulatedCart``,
-SDO requests get a length check first).
+SDO requests get a length check first). ``LocalNode.set_data`` is wrapped for the
+fault injection ``Faults.ignore_sdo_writes``: during an SDO request, a write to a listed
+object is checked as canopen checks it (exists, writable, length) and then dropped, so
+the client gets its normal confirmation.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from canopen import SdoAbortedError
+from canopen.objectdictionary import datatypes as dt
 
 from dmcd.drives.cia402 import State
 from dmcd.sim.config import HeartbeatWatch
@@ -60,6 +64,8 @@ class ObjectGlue:
         self._pulses = encoder_pulses_per_turn
         self._network: SimNetwork | None = None
         self._subscribed: list[tuple[int, _Callback]] = []
+        self._in_sdo = False  # an SDO request is being served (for ignore_sdo_writes)
+        self._set_data: Callable[..., None] = drive.node.set_data
         self.history_length = len(self.od[0x1003]) - 1 if 0x1003 in self.od else 0
         d = drive
         self.live: dict[tuple[int, int], Callable[[], int]] = {
@@ -92,6 +98,7 @@ class ObjectGlue:
         network.unsubscribe(node.sdo.rx_cobid, node.sdo.on_request)
         network.unsubscribe(0, node.nmt.on_command)
         setattr(node.nmt, "start_heartbeat", _no_heartbeat_thread)  # noqa: B010
+        setattr(node, "set_data", self._set_data_checked)  # noqa: B010
         node.add_read_callback(self._on_read)
         node.add_write_callback(self._on_write)
         self._subscribe(node.sdo.rx_cobid, self._on_sdo_request)
@@ -128,7 +135,28 @@ class ObjectGlue:
         if len(data) != 8:  # CiA 301: every SDO frame has 8 bytes
             self.d.malformed_frames += 1
             return
-        self.node.sdo.on_request(cob_id, data, timestamp)
+        self._in_sdo = True
+        try:
+            self.node.sdo.on_request(cob_id, data, timestamp)
+        finally:
+            self._in_sdo = False
+
+    def _set_data_checked(
+        self, index: int, subindex: int, data: bytes, check_writable: bool = False
+    ) -> None:
+        """``LocalNode.set_data``, but an SDO write listed in ``ignore_sdo_writes`` is
+        validated as canopen does and then silently dropped (fault injection)."""
+        if self._in_sdo and (index, subindex) in self.d.faults.ignore_sdo_writes:
+            var = find_variable(self.od, index, subindex)
+            if var is None:
+                raise SdoAbortedError(0x06020000 if index not in self.od else 0x06090011)
+            if check_writable and not var.writable:
+                raise SdoAbortedError(0x06010002)  # attempt to write a read-only object
+            if var.data_type in dt.NUMBER_TYPES and 8 * len(data) != len(var):
+                raise SdoAbortedError(0x06070010)  # data type / length does not match
+            self.d.ignored_sdo_writes += 1
+            return
+        self._set_data(index, subindex, data, check_writable)
 
     # ------------------------------------------------------------------ values
 
