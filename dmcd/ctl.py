@@ -12,6 +12,8 @@
     watch [--rate HZ] [--fields a,b,c] [--count N]
     record --seconds N --out FILE.csv [--rate HZ] [--fields a,b,c]
     plot FILE.csv --out FILE.png
+    faults
+    dump [--reason TEXT]
     call METHOD [PARAMS_JSON]
 
 Units are SI as in the protocol (positions in m, speeds in m/s, ...); people see lengths
@@ -25,6 +27,10 @@ N)``) or a local failure (e.g. matplotlib missing for ``plot``); 2 bad arguments
 request is sent); 3 cannot connect to the socket (the path and the reason); 4 connected but
 no usable answer (timeout, connection closed, garbage); 130 interrupted (``watch`` ends
 with 0 on Ctrl-C: that is how it is meant to end).
+
+``faults`` lists the flight recordings in the daemon's state directory (newest first:
+UTC time, cause, rows, file); ``dump`` asks the daemon to write one now and prints the path
+it will have (the daemon writes it over the next cycles' spare time).
 
 ``--json`` prints the result as one JSON object: the method's result, or for ``move
 --wait`` and ``wait`` ``{"move": ..., "wait": ..., "status": ...}``; ``watch --json`` prints
@@ -63,6 +69,7 @@ from dmcd.ctl_commands import (
     TelemetryTable,
     Unreachable,
     check_output,
+    faults_lines,
     plot_csv,
     quantity,
     record,
@@ -109,6 +116,8 @@ WATCH_FIELDS: Final = ("t", "state", "x", "v", "x_ref", "v_ref", "u")
 RECORD_FIELDS: Final = tuple(TELEMETRY_FIELDS)
 SECONDS_RANGE: Final = Range(0.0, 86400.0, "s", low_open=True)
 MAX_COUNT: Final = 10**9
+REASON_MAX_CHARS: Final = 200
+"""The longest ``dump --reason`` (the protocol's bound on ``dump``'s ``reason``)."""
 
 NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
 """A negative number as a user writes it, exponent included: a value, never an option."""
@@ -184,6 +193,15 @@ def field_list(text: str) -> tuple[str, ...]:
     if len(set(names)) != len(names):
         raise argparse.ArgumentTypeError(f"a field is listed twice in {text!r}")
     return names
+
+
+def reason_text(text: str) -> str:
+    """An argparse type for ``dump --reason``: at most REASON_MAX_CHARS characters."""
+    if len(text) > REASON_MAX_CHARS:
+        raise argparse.ArgumentTypeError(
+            f"must be at most {REASON_MAX_CHARS} characters, got {len(text)}"
+        )
+    return text
 
 
 def socket_path(text: str) -> str:
@@ -345,6 +363,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("csv", metavar="FILE.csv", type=Path, help="a file written by 'record'")
     p.add_argument(
         "--out", metavar="FILE.png", type=Path, required=True, help="the image (.png/.svg/.pdf)"
+    )
+
+    add("faults", run_faults, "list the flight recordings (newest first) and what is pending")
+    p = add("dump", run_dump, "write the flight recorder's last seconds to a file now")
+    p.add_argument(
+        "--reason",
+        metavar="TEXT",
+        type=reason_text,
+        help=f"why (in the file's name and header; at most {REASON_MAX_CHARS} characters)",
     )
 
     p = add("call", run_call, "send any method (e.g. track) and print its result as JSON")
@@ -523,6 +550,23 @@ def run_plot(args: argparse.Namespace) -> int:
     columns = ["t", *table.numeric]
     result = {"out": str(out), "rows": len(table.t), "columns": columns}
     emit(args, result, [f"wrote {out} ({len(table.t)} rows of {','.join(columns)})"])
+    return EXIT_OK
+
+
+def run_faults(args: argparse.Namespace) -> int:
+    with connect(args) as conn:
+        result = conn.call("faults")
+    emit(args, result, faults_lines(result))
+    return EXIT_OK
+
+
+def run_dump(args: argparse.Namespace) -> int:
+    params = {} if args.reason is None else {"reason": args.reason}
+    with connect(args) as conn:
+        result = conn.call("dump", params)
+    path = result.get("file") if isinstance(result, dict) else None
+    line = f"dump: recording to {path}" if isinstance(path, str) else f"dump: {summary(result)}"
+    emit(args, result, [line])
     return EXIT_OK
 
 

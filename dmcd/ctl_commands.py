@@ -391,6 +391,39 @@ def summary(result: Any) -> str:
     return scalar(result)
 
 
+def _count(n: int, word: str) -> str:
+    return f"{n} {word}{'' if n == 1 else 's'}"
+
+
+def faults_lines(result: Any) -> list[str]:
+    """``faults`` for a person: where, how many, one aligned line per recording (UTC time,
+    cause, rows, file; newest first), then the recorder's errors."""
+    if not isinstance(result, dict):
+        return [scalar(result)]
+    where = scalar(result.get("state_dir"))
+    listed = result.get("recordings")
+    recordings = [r for r in listed if isinstance(r, dict)] if isinstance(listed, list) else []
+    pending = result.get("pending")
+    head = f"{_count(len(recordings), 'recording')} in {where}"
+    if _is_number(pending) and pending:
+        head += f"; {_count(int(pending), 'recording')} being written"
+    lines = [head]
+    if recordings:
+        table = [("time (UTC)", "cause", "rows", "file")]
+        for r in recordings:
+            utc = str(r.get("utc", "?")).replace("T", " ", 1)
+            table.append((utc, _clip(scalar(r.get("cause", "")), 48), scalar(r.get("rows")),
+                          scalar(r.get("file"))))  # fmt: skip
+        widths = [max(len(row[i]) for row in table) for i in range(3)]
+        for utc, cause, rows, name in table:
+            cells = (utc.ljust(widths[0]), cause.ljust(widths[1]), rows.rjust(widths[2]), name)
+            lines.append("  ".join(cells))
+    errors = result.get("errors")
+    for error in errors if isinstance(errors, list) else []:
+        lines.append(f"error: {scalar(error)}")
+    return lines
+
+
 class TelemetryTable:
     """``watch``'s output: a header with units, then one aligned row per notification."""
 

@@ -850,6 +850,145 @@ def test_plot_refuses_what_is_not_a_recording(
     assert not out.exists()
 
 
+# -- the flight recorder: faults and dump --------------------------------------------------
+
+
+def _reason_param() -> protocol.Param:
+    """``dump``'s ``reason`` as proposed for the protocol: a string of ≤ 200 characters."""
+    expected = f"a string of at most {ctl.REASON_MAX_CHARS} characters"
+
+    def check(field: str, value: Any) -> str:
+        if not isinstance(value, str) or len(value) > ctl.REASON_MAX_CHARS:
+            raise RpcError(protocol.INVALID_PARAMS, f"{field} must be {expected}", {"field": field})
+        return value
+
+    return protocol.Param(expected, check, required=False)
+
+
+@pytest.fixture
+def recorder_methods(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The fake validates with the protocol module: give it ``faults`` and ``dump`` until
+    the protocol has them (then its own entries are used, unchanged)."""
+    missing: dict[str, Mapping[str, protocol.Param]] = {}
+    if "faults" not in protocol.SCHEMAS:
+        missing["faults"] = {}
+    if "dump" not in protocol.SCHEMAS:
+        missing["dump"] = {"reason": _reason_param()}
+    if missing:
+        monkeypatch.setattr(protocol, "SCHEMAS", {**protocol.SCHEMAS, **missing})
+
+
+FAULTS = {
+    "state_dir": "/var/lib/dmcd",
+    "recordings": [
+        {
+            "file": "20261214T051503.123Z-feedback-missing-in-3-cycles-in-a-row.csv",
+            "utc": "2026-12-14T05:15:03.123Z",
+            "cause": "feedback missing in 3 cycles in a row",
+            "rows": 10000,
+            "bytes": 2512345,
+        },
+        {
+            "file": "20261213T220001.007Z-before-test-3.csv",
+            "utc": "2026-12-13T22:00:01.007Z",
+            "cause": "before test 3",
+            "rows": 812,
+            "bytes": 201234,
+        },
+    ],
+    "pending": 1,
+    "errors": ["20261214T051600.000Z-x.csv: writing failed: No space left on device"],
+}
+
+
+@pytest.mark.usefixtures("recorder_methods")
+def test_faults_for_people(server: FakeServer, capsys: pytest.CaptureFixture[str]) -> None:
+    server.replies["faults"] = Reply(FAULTS)
+    status, out, err = at(server, capsys, "faults")
+    assert (status, err) == (0, "")
+    assert out.splitlines() == [
+        "2 recordings in /var/lib/dmcd; 1 recording being written",
+        "time (UTC)                cause                                   rows  file",
+        "2026-12-14 05:15:03.123Z  feedback missing in 3 cycles in a row  10000  "
+        "20261214T051503.123Z-feedback-missing-in-3-cycles-in-a-row.csv",
+        "2026-12-13 22:00:01.007Z  before test 3                            812  "
+        "20261213T220001.007Z-before-test-3.csv",
+        "error: 20261214T051600.000Z-x.csv: writing failed: No space left on device",
+    ]
+    assert server.calls == [("faults", {})]
+
+
+@pytest.mark.usefixtures("recorder_methods")
+def test_faults_json_and_none(server: FakeServer, capsys: pytest.CaptureFixture[str]) -> None:
+    server.replies["faults"] = Reply(FAULTS)
+    status, out, _ = at(server, capsys, "faults", "--json")
+    assert status == 0 and json.loads(out) == FAULTS
+    empty = {"state_dir": "/tmp/s", "recordings": [], "pending": 0, "errors": []}
+    server.replies["faults"] = Reply(empty)
+    assert at(server, capsys, "faults")[:2] == (0, "0 recordings in /tmp/s\n")
+
+
+def test_faults_lines_survive_odd_results() -> None:
+    assert ctl_commands.faults_lines("ok") == ["ok"]
+    odd = {"recordings": [{"file": "f.csv"}, "junk"], "pending": None, "errors": "x"}
+    assert ctl_commands.faults_lines(odd) == [
+        "1 recording in none",
+        "time (UTC)  cause  rows  file",
+        "?                  none  f.csv",
+    ]
+
+
+@pytest.mark.usefixtures("recorder_methods")
+def test_dump_with_and_without_a_reason(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = "/var/lib/dmcd/20261214T051503.123Z-requested.csv"
+    server.replies["dump"] = Reply({"file": path})
+    assert at(server, capsys, "dump") == (0, f"dump: recording to {path}\n", "")
+    status, out, _ = at(server, capsys, "dump", "--reason", "before test 3", "--json")
+    assert status == 0 and json.loads(out) == {"file": path}
+    reason = "r" * ctl.REASON_MAX_CHARS
+    assert at(server, capsys, "dump", "--reason", reason)[0] == 0
+    assert server.calls == [
+        ("dump", {}),
+        ("dump", {"reason": "before test 3"}),
+        ("dump", {"reason": reason}),
+    ]
+
+
+@pytest.mark.usefixtures("recorder_methods")
+def test_dump_refuses_a_long_reason_without_sending(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    status, out, err = at(server, capsys, "dump", "--reason", "r" * (ctl.REASON_MAX_CHARS + 1))
+    assert (status, out) == (2, "")
+    assert "--reason" in err and f"at most {ctl.REASON_MAX_CHARS} characters" in err
+    assert server.calls == []
+
+
+@pytest.mark.usefixtures("recorder_methods")
+def test_the_protocol_bounds_the_reason_as_dmcctl_does() -> None:
+    """dmcctl's bound is the protocol's: 200 characters pass, 201 do not."""
+    assert protocol.validate("faults", {}) == {}
+    assert protocol.validate("dump", {}) == {"reason": None}
+    ok = "r" * ctl.REASON_MAX_CHARS
+    assert protocol.validate("dump", {"reason": ok}) == {"reason": ok}
+    for bad in ("r" * (ctl.REASON_MAX_CHARS + 1), 42, None):
+        with pytest.raises(RpcError) as info:
+            protocol.validate("dump", {"reason": bad})
+        assert info.value.code == protocol.INVALID_PARAMS and "params.reason" in info.value.message
+    with pytest.raises(RpcError):
+        protocol.validate("faults", {"reason": "x"})
+
+
+@pytest.mark.usefixtures("recorder_methods")
+def test_dump_error_from_the_daemon(server: FakeServer, capsys: pytest.CaptureFixture[str]) -> None:
+    server.replies["dump"] = Reply(error=(-32000, "flight recorder: no state directory"))
+    status, out, err = at(server, capsys, "dump")
+    assert (status, out) == (1, "")
+    assert err == "dmcctl: error: flight recorder: no state directory (code -32000)\n"
+
+
 # -- the program ----------------------------------------------------------------------------
 
 
@@ -857,7 +996,8 @@ def test_version_and_help(capsys: pytest.CaptureFixture[str]) -> None:
     assert run(capsys, "--version") == (0, f"dmcctl {dmcd.__version__}\n", "")
     status, out, _ = run(capsys, "--help")
     assert status == 0
-    for command in ("move", "status", "watch", "record", "plot", "set-position", "exit status"):
+    commands = ("move", "status", "watch", "record", "plot", "set-position", "faults", "dump")
+    for command in (*commands, "exit status"):
         assert command in out
     status, out, _ = run(capsys, "record", "--help")
     assert status == 0 and "--seconds" in out and "--out" in out
