@@ -151,3 +151,20 @@ daemon:
   settle_window_s: 0.05
   state_dir: ''               # flight recordings; empty: $STATE_DIRECTORY, $XDG_STATE_HOME/dmcd
   recorder_seconds: 10.0
+
+# what the supervisor checks every cycle; a fault ends in a planned quick stop within the
+# quickstop_* limits while the drives are healthy, else the torque off at once
+supervisor:
+  min_ferror_m: 0.0005         # following-error limit at standstill ...
+  ferror_m: 0.002              # ... rising linearly to this at move.vmax
+  saturation_s: 0.5            # the force at its limit this long
+  max_speed_m_s: 0.5           # an encoder step implying more is garbage
+  max_disagreement_m: 0.001    # the two motors' positions apart by more
+  frozen_cycles: 20            # an encoder unchanged this long while the reference moves
+  frozen_speed_m_s: 0.005
+  drive_heartbeat_factor: 2.5  # a drive heartbeat lost after this x drives.drive_heartbeat_ms
+  overrun_skipped: 100         # this many deadlines skipped ...
+  overrun_window_cycles: 1000  # ... within this many cycles
+  quickstop_amax: 0.2
+  quickstop_jmax: 2.0
+  quickstop_smax: 50.0

@@ -203,6 +203,46 @@ class DaemonConfig:
 
 
 @dataclass(frozen=True)
+class SupervisorConfig:
+    """Limits the supervisor checks every cycle (SI), and the quick stop it plans.
+
+    The following-error limit is ``min_ferror_m`` at standstill, rising linearly with the
+    reference speed to ``ferror_m`` at ``move.vmax`` (LinuxCNC's MIN_FERROR and FERROR).
+    """
+
+    min_ferror_m: float = 0.5e-3
+    ferror_m: float = 2e-3
+    saturation_s: float = 0.5  # the force at its limit this long without a break
+    max_speed_m_s: float = 0.5  # an encoder step that implies more is garbage
+    max_disagreement_m: float = 1e-3  # the two motors apart by more: backlash+deflection≈0.7 mm
+    frozen_cycles: int = 20  # an encoder unchanged this long while the reference moves
+    frozen_speed_m_s: float = 5e-3  # "moves": at least this fast
+    drive_heartbeat_factor: float = 2.5  # a drive's heartbeat lost after this × its period
+    overrun_skipped: int = 100  # this many deadlines skipped ...
+    overrun_window_cycles: int = 1000  # ... within this many cycles: the cycle is failing
+    quickstop_amax: float = 0.2  # the planned quick stop's limits (vmax is move.vmax)
+    quickstop_jmax: float = 2.0
+    quickstop_smax: float = 50.0
+
+    def __post_init__(self) -> None:
+        for name, unit in (
+            ("min_ferror_m", "m"), ("ferror_m", "m"), ("saturation_s", "s"),
+            ("max_speed_m_s", "m/s"), ("max_disagreement_m", "m"),
+            ("frozen_speed_m_s", "m/s"), ("drive_heartbeat_factor", ""),
+            ("quickstop_amax", "m/s²"), ("quickstop_jmax", "m/s³"), ("quickstop_smax", "m/s⁴"),
+        ):  # fmt: skip
+            _positive(name, getattr(self, name), unit)
+        if not self.min_ferror_m <= self.ferror_m:
+            raise ConfigError(
+                f"min_ferror_m ({self.min_ferror_m}) must not exceed ferror_m ({self.ferror_m})"
+            )
+        for name in ("frozen_cycles", "overrun_skipped", "overrun_window_cycles"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 1_000_000):
+                raise ConfigError(f"{name} must be an integer in 1..1000000 cycles, got {v!r}")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration; ``period_s`` is the control period."""
 
@@ -215,6 +255,7 @@ class Config:
     plant: CartParams = field(default_factory=CartParams)
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
 
     def __post_init__(self) -> None:
         p = self.period_s

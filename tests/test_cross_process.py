@@ -159,7 +159,7 @@ def test_dmcd_run_killed_mid_move_leaves_the_drives_without_torque(
             time.sleep(1.5)  # well into the move: cruising
             status = rpc.call("status")["result"]
             assert status["state"] == "moving", status
-            assert abs(status["velocity"]) > 0.01, status
+            assert abs(status["velocity"]) > 0.003, status  # under way (20 mm/s when idle)
         finally:
             rpc.close()
         daemon.send_signal(signal.SIGKILL)

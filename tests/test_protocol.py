@@ -442,6 +442,9 @@ VALID: list[tuple[str, dict[str, Any], dict[str, Any]]] = [
     ("unsubscribe", {}, {}),
     ("wait", {"until": "idle", "timeout": 3600}, {"until": "idle", "timeout": 3600.0}),
     ("wait", {"until": "settled", "timeout": 1e-9}, {"until": "settled", "timeout": 1e-9}),
+    ("faults", {}, {}),
+    ("dump", {}, {"reason": None}),
+    ("dump", {"reason": "before the test run"}, {"reason": "before the test run"}),
 ]
 
 
@@ -469,6 +472,8 @@ def test_every_method_covered() -> None:
         "subscribe",
         "unsubscribe",
         "wait",
+        "faults",
+        "dump",
     )
 
 

@@ -71,6 +71,7 @@ class ControlLoop:
         self.config = controller
         self.mech = mechanics
         self.period_s = period_s
+        self._configs = (split, observer)
         self.observer = Observer(observer, period_s)
         self.splitter = CnSplit(split, mechanics.torque_max_nm)
         self.split_to_target = split.reference == "target"
@@ -115,6 +116,18 @@ class ControlLoop:
         self.offset_m = 0.0  # set_position: the coordinate the encoders' zero stands for
 
     # -- commands (between cycles) ---------------------------------------------------------
+
+    def restart(self) -> None:
+        """Fresh controller state (after a fault: nothing of it, NaN included, survives):
+        observer, PIDs, split and histories rebuilt; the coordinate (``offset_m``) kept.
+        The next step re-initialises the observer and holds where the cart is."""
+        offset, x, x_hat = self.offset_m, self.x_meas, self.x_hat
+        split, observer = self._configs
+        self.__init__(  # type: ignore[misc]
+            self.config, split, observer, self.mech, self.period_s, self.torque_delay_cycles
+        )
+        self.offset_m = offset
+        self.x_meas, self.x_hat = x, x_hat  # the last measurement stays what it was
 
     def hold(self, x_m: float) -> None:
         """Hold ``x_m`` (constant reference, its own target)."""

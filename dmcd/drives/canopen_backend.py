@@ -14,6 +14,7 @@ bounds the wait for the TPDOs.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import Counter, deque
 from collections.abc import Callable
@@ -46,6 +47,13 @@ HOLD_WORD = {
     cia402.State.QUICK_STOP_ACTIVE: cia402.CW_QUICK_STOP,
 }
 """The controlword that keeps a drive in a state it has reached."""
+ENABLED = cia402.State.OPERATION_ENABLED
+
+# SocketCAN error frames (linux/can/error.h): class bits in the CAN id, details in data
+CAN_ERR_CRTL = 0x00000004  # controller problems, data[1] says which
+CAN_ERR_BUSOFF = 0x00000040
+CAN_ERR_CRTL_WARNING = 0x04 | 0x08  # RX or TX error warning
+CAN_ERR_CRTL_PASSIVE = 0x10 | 0x20  # RX or TX error passive
 
 
 @dataclass
@@ -63,6 +71,8 @@ class DriveStatus:
     emcy: deque[tuple[float, int, int]] = field(default_factory=lambda: deque(maxlen=32))
     tpdo_seen: bool = False
     was_enabled: bool = False  # reached Operation enabled since the last enable request
+    heartbeat_cycle: int = 0  # the master's cycle of its last heartbeat (or of the enable)
+    rebooted: bool = False  # a boot-up frame came: its set-up (PDO mapping...) is gone
 
 
 class CanopenDrives:
@@ -80,14 +90,21 @@ class CanopenDrives:
         pump: Callable[[], object] | None = None,
         listener: can.Listener | None = None,
         rx_timeout_s: float = 0.0,
+        drive_heartbeat_timeout_s: float = 0.0,
+        between: Callable[[], object] | None = None,
     ) -> None:
         self.bus = bus
         self.units = units
         self.current_mode = mode == "current"
         self.period_s = period_s
         self.pump = pump
+        self.between = between  # lockstep: simulated drives act between two cycles
         self.listener = listener
         self.rx_timeout_s = rx_timeout_s
+        # a drive's heartbeat is lost after this many cycles without one (0: not checked)
+        self.heartbeat_timeout_cycles = (
+            math.ceil(drive_heartbeat_timeout_s / period_s) if drive_heartbeat_timeout_s else 0
+        )
         self.drives = (DriveStatus(node_ids[0]), DriveStatus(node_ids[1]))
         self.tpdo_of = {COB_TPDO1 + n: i for i, n in enumerate(node_ids)}
         self.emcy_of = {COB_EMCY + n: i for i, n in enumerate(node_ids)}
@@ -106,6 +123,11 @@ class CanopenDrives:
         self.t_s = 0.0
         self.log_offset_s = 0.0  # added to the cycle's time in frame timestamps
         self.fault: str | None = None  # latched: a drive left Operation enabled, or an EMCY
+        self.fault_kind: str | None = None  # its class: drive, emcy, heartbeat, reboot, bus
+        self.bus_off = False  # the controller reported bus-off (or a send failed)
+        # sticky until a fresh SDO set-up: the drives' communication set-up is in doubt
+        # (a reboot, a heartbeat lost either way, bus-off, a drive left NMT operational)
+        self.needs_setup = False
         self.anomalies: Counter[str] = Counter()
         self._reported: Counter[str] = Counter()
         self.frames_in = 0
@@ -120,6 +142,7 @@ class CanopenDrives:
         for d in self.drives:
             d.target = cia402.State.OPERATION_ENABLED
             d.was_enabled = False
+            d.heartbeat_cycle = self.cycle
         return True
 
     def disable(self) -> None:
@@ -134,12 +157,17 @@ class CanopenDrives:
     def reset(self) -> None:
         """Clear the latched fault: fault-reset edges go out until the drives leave FAULT."""
         self.fault = None
+        self.fault_kind = None
+        self.bus_off = False
+        for d in self.drives:
+            d.heartbeat_cycle = self.cycle
         self.disable()
 
-    def _latch(self, reason: str) -> None:
+    def _latch(self, reason: str, kind: str = "drive") -> None:
         """Any drive trouble while enabled ends in both drives disabled, reason kept."""
         if self.fault is None:
             self.fault = reason
+            self.fault_kind = kind
         self.disable()
 
     @property
@@ -150,7 +178,14 @@ class CanopenDrives:
 
     def _send(self, msg: can.Message) -> None:
         msg.timestamp = self.t_s
-        self.bus.send(msg)
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError) as exc:  # bus-off, a full TX queue, the link gone
+            self.anomalies["send_failed"] += 1
+            if not self.bus_off:
+                self.bus_off = self.needs_setup = True
+                self._latch(f"CAN send failed: {exc}", "bus")
+            return
         self.frames_out += 1
         if self.listener is not None:
             self.listener.on_message_received(
@@ -165,6 +200,8 @@ class CanopenDrives:
         a, b = self.drives
         a.tpdo_seen = b.tpdo_seen = False
         recv = self.bus.recv
+        if self.between is not None:
+            self.between()
         while (msg := recv(0.0)) is not None:  # what came after the last cycle's deadline
             self._receive(msg)
         # a TPDO here answers an earlier SYNC: its state counts, its counts are not fresh
@@ -188,6 +225,14 @@ class CanopenDrives:
         while (msg := recv(0.0)) is not None:  # whatever else is already there
             self._receive(msg)
         ok = a.tpdo_seen and b.tpdo_seen
+        limit = self.heartbeat_timeout_cycles
+        if limit and self.fault is None:
+            for d in self.drives:
+                if d.target is ENABLED and self.cycle - d.heartbeat_cycle > limit:
+                    self.needs_setup = True
+                    self._latch(f"node {d.node_id}: heartbeat lost (none for "
+                                f"{(self.cycle - d.heartbeat_cycle) * self.period_s * 1e3:.0f} ms)",
+                                "heartbeat")  # fmt: skip
         return Feedback(t_s, a.counts, b.counts, ok, fault=self.fault)
 
     def _receive(self, msg: can.Message) -> None:
@@ -197,7 +242,7 @@ class CanopenDrives:
             self.listener.on_message_received(msg)
         cob = msg.arbitration_id
         if msg.is_error_frame:
-            self.anomalies["error_frame"] += 1
+            self._error_frame(msg)
             return
         if msg.is_remote_frame or msg.is_extended_id:
             self.anomalies["remote_or_extended_frame"] += 1  # legal on a bus, never ours
@@ -230,7 +275,12 @@ class CanopenDrives:
                 return
             d = self.drives[i]
             d.nmt_state = data[0]
-            if data[0] != 0x05 and d.was_enabled and d.target == cia402.State.OPERATION_ENABLED:
+            d.heartbeat_cycle = self.cycle
+            if data[0] == 0x00:  # boot-up: the drive restarted, its set-up is gone
+                d.rebooted = self.needs_setup = True
+                self._latch(f"node {d.node_id}: rebooted (boot-up frame)", "reboot")
+            elif data[0] != 0x05 and d.was_enabled and d.target == cia402.State.OPERATION_ENABLED:
+                self.needs_setup = True  # only a set-up brings it back to operational
                 self._latch(f"node {d.node_id}: NMT state 0x{data[0]:02X} while enabled")
             return
         i = self.emcy_of.get(cob)
@@ -242,12 +292,31 @@ class CanopenDrives:
             d = self.drives[i]
             d.emcy.append((self.t_s, code, register))
             self.anomalies["emcy"] += 1
+            if code & 0xFF00 == 0x8100:  # communication (0x8130 heartbeat): reset comm
+                self.needs_setup = True
             if code != 0 and d.target == cia402.State.OPERATION_ENABLED:
                 self._latch(
-                    f"node {d.node_id}: EMCY 0x{code:04X} (error register 0x{register:02X})"
+                    f"node {d.node_id}: EMCY 0x{code:04X} (error register 0x{register:02X})",
+                    "emcy",
                 )
             return
         self.anomalies["unexpected_cob_id"] += 1
+
+    def _error_frame(self, msg: can.Message) -> None:
+        """SocketCAN error frames (linux/can/error.h): bus-off latches a fault; controller
+        warnings and error-passive are counted (the bus still works)."""
+        self.anomalies["error_frame"] += 1
+        cls = msg.arbitration_id
+        if cls & CAN_ERR_BUSOFF:
+            self.anomalies["bus_off"] += 1
+            self.bus_off = self.needs_setup = True
+            self._latch("CAN bus-off (error frame from the controller)", "bus")
+        elif cls & CAN_ERR_CRTL and len(msg.data) > 1:
+            status = msg.data[1]
+            if status & CAN_ERR_CRTL_PASSIVE:
+                self.anomalies["error_passive"] += 1
+            elif status & CAN_ERR_CRTL_WARNING:
+                self.anomalies["error_warning"] += 1
 
     def command(self, tau_a_nm: float, tau_b_nm: float) -> None:
         """Send both RPDOs: the CiA 402 step towards each target, and the torque."""

@@ -151,6 +151,7 @@ def open_backend(
         drives = CanopenDrives(
             master_bus, tuple(d.node_ids), d.units(), d.mode, period,  # type: ignore[arg-type]
             d.master_node_id, d.master_heartbeat_ms / 1000.0, pump=sim.pump, listener=logger,
+            drive_heartbeat_timeout_s=heartbeat_timeout_s(config), between=sim.between_cycles,
         )  # fmt: skip
         enable(drives, d.enable_timeout_cycles, period)
         return Backend(drives, sim.cart, stack, drives, sim)
@@ -185,7 +186,7 @@ def _open_real_bus(
         drives = CanopenDrives(
             bus, tuple(d.node_ids), d.units(), d.mode, config.period_s,  # type: ignore[arg-type]
             d.master_node_id, d.master_heartbeat_ms / 1000.0, listener=logger,
-            rx_timeout_s=d.rx_timeout_s,
+            rx_timeout_s=d.rx_timeout_s, drive_heartbeat_timeout_s=heartbeat_timeout_s(config),
         )  # fmt: skip
         enable(drives, d.enable_timeout_cycles, config.period_s)
         return Backend(drives, None, stack, drives)
@@ -254,3 +255,8 @@ def enable(drives: CanopenDrives, max_cycles: int, period_s: float) -> None:
     raise DriveSetupError(
         f"CiA 402 enable: not Operation enabled after {max_cycles} cycles ({states})"
     )
+
+
+def heartbeat_timeout_s(config: Config) -> float:
+    """How long the master waits for a drive's heartbeat before it calls it lost."""
+    return config.drives.drive_heartbeat_ms / 1000.0 * config.supervisor.drive_heartbeat_factor

@@ -10,6 +10,7 @@ from collections.abc import Callable
 
 from dmcd.control.loop import ControlLoop
 from dmcd.drives.interface import DrivePair
+from dmcd.runtime.supervisor import OFF, Fault, Supervisor
 from dmcd.runtime.telemetry import Telemetry
 
 COLUMNS = (
@@ -27,7 +28,7 @@ NO_TRUTH = (float("nan"),) * 4
 
 
 class Runner:
-    """Drives one ``ControlLoop`` over one ``DrivePair``."""
+    """Drives one ``ControlLoop`` over one ``DrivePair``, under an optional ``Supervisor``."""
 
     def __init__(
         self,
@@ -37,6 +38,7 @@ class Runner:
         telemetry: Telemetry,
         truth: Truth | None = None,
         max_missed: int = 3,
+        supervisor: Supervisor | None = None,
     ) -> None:
         self.loop = loop
         self.drives = drives
@@ -49,30 +51,72 @@ class Runner:
         self.missed_in_row = 0
         self.missed_total = 0
         self.last_torques = (0.0, 0.0)
-        self.fault: str | None = None
+        self.supervisor = supervisor
+        self.supervise = False  # the daemon turns it on while the drives are enabled
+        self.moving = False  # the daemon: a reference is moving (soft-limit check)
+        self.report: Fault | None = None  # the first fault since the last reset
+        self.torque_off = False
+        self._t = 0.0
+
+    @property
+    def fault(self) -> str | None:
+        """The latched fault's cause, None when there is none."""
+        return self.report.cause if self.report is not None else None
+
+    def clear_fault(self) -> None:
+        """Forget the latched fault (``reset``); the supervisor starts its history afresh."""
+        self.report = None
+        self.torque_off = False
+        self.missed_in_row = 0
+        if self.supervisor is not None:
+            self.supervisor.reset()
+
+    def trip(self, fault: Fault) -> None:
+        """Latch ``fault``: the first one wins, except that an ``off`` fault replaces a
+        ``stop`` one (it escalates the reaction); ``off`` takes the torque off from now."""
+        report = self.report
+        if report is None or (fault.reaction == OFF and report.reaction != OFF):
+            self.report = fault.at(self.k, self._t)
+        if fault.reaction == OFF:
+            self.torque_off = True
 
     def cycle(self, t_s: float) -> None:
         """One control cycle at ``t_s``.
 
         Without fresh feedback the core is not stepped on stale counts: the last torques
-        are repeated, and after ``max_missed`` misses in a row the torques go to zero and
-        ``fault`` says why (the supervisor of a later issue takes it from there).
+        are repeated, and after ``max_missed`` misses in a row the torque goes off. With
+        feedback the core is always stepped (the measurement stays current while faulted);
+        its torques are replaced by zero once a fault has taken the torque off.
         """
+        self._t = t_s
         loop = self.loop
         fb = self.drives.sync(t_s)
-        if fb.fault is not None and self.fault is None:
-            self.fault = fb.fault
-        if fb.ok and self.fault is None:
+        if fb.fault is not None and not self.torque_off:
+            kind = getattr(self.drives, "fault_kind", None) or "drive"
+            self.trip(Fault(kind, fb.fault, OFF))
+        if fb.ok:
             self.missed_in_row = 0
             tau_a, tau_b = loop.step(t_s, fb.counts_a, fb.counts_b, fb.scale_m)
+            sup = self.supervisor
+            if sup is not None and self.supervise and not self.torque_off:
+                # on during a planned quick stop too: what it finds then takes the torque off
+                found = sup.check(
+                    fb.counts_a, fb.counts_b, loop.x_ref, loop.v_ref, loop.x_meas,
+                    loop.force_n, loop.limit_n, tau_a, tau_b, self.moving, t_s,
+                    self.report is not None,
+                )  # fmt: skip
+                if found is not None:
+                    self.trip(found)
         else:
-            self.missed_in_row += fb.ok is False
-            self.missed_total += fb.ok is False
+            self.missed_in_row += 1
+            self.missed_total += 1
             tau_a, tau_b = self.last_torques
-            if self.missed_in_row >= self.max_missed and self.fault is None:
-                self.fault = f"feedback missing in {self.missed_in_row} cycles in a row"
-            if self.fault is not None:
-                tau_a = tau_b = 0.0
+            if self.missed_in_row >= self.max_missed and not self.torque_off:
+                self.trip(Fault("feedback_missing", f"feedback missing in "
+                                f"{self.missed_in_row} cycles in a row", OFF,
+                                {"missed": self.missed_in_row}))  # fmt: skip
+        if self.torque_off:
+            tau_a = tau_b = 0.0
         self.last_torques = (tau_a, tau_b)
         self.drives.command(tau_a, tau_b)
         truth = self.truth() if self.truth is not None else NO_TRUTH

@@ -21,15 +21,18 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import can
 import structlog
 
 from dmcd.drives import cia402
 from dmcd.errors import PlanningError
 from dmcd.runtime import rt
-from dmcd.runtime.backends import Backend, open_backend
-from dmcd.runtime.clock import CycleStats, RealTimeClock
+from dmcd.runtime.backends import Backend, configure_over_sdo, open_backend
+from dmcd.runtime.clock import CycleClock, CycleStats, CycleTiming, RealTimeClock
+from dmcd.runtime.recorder import Recorder, resolve_state_dir
 from dmcd.runtime.runner import COLUMNS, Runner
 from dmcd.runtime.simulate import build_loop
+from dmcd.runtime.supervisor import STOP, Fault, Supervisor
 from dmcd.runtime.telemetry import Telemetry
 from dmcd.schema import Config
 from dmcd.server import protocol
@@ -43,6 +46,9 @@ log = structlog.get_logger("dmcd.daemon")
 
 SERVICE_MARGIN_NS = 150_000
 """Socket work stops this long before the next deadline."""
+ENABLED = cia402.State.OPERATION_ENABLED
+POST_FAULT_S = 0.5
+"""A fault's flight recording ends this long after it, so that it shows the reaction."""
 WATCHDOG_MAX_SKIPPED_SHARE = 0.5
 """WATCHDOG=1 is withheld when more than this share of the deadlines since the last one
 were skipped: the cycle no longer keeps its period."""
@@ -88,6 +94,11 @@ class Daemon:
         self.track_end_s = math.inf
         self.stop_reason: str | None = None
         self.exit_stop_planned = False
+        self.disabled_after = True
+        m, q = config.move, config.supervisor
+        self.quickstop_limits = Limits(m.vmax, max(m.amax, q.quickstop_amax),
+                                       max(m.jmax, q.quickstop_jmax),
+                                       max(m.smax, q.quickstop_smax))  # fmt: skip
 
     # -- life cycle -----------------------------------------------------------------------
 
@@ -102,27 +113,14 @@ class Daemon:
         finally:
             self.backend.close()
             log.info("drives disabled, NMT stopped")
+            recorder = getattr(self, "recorder", None)
+            if recorder is not None:  # a fault recorded just before the end is kept
+                recorder.drain(5.0)
+                recorder.close()
 
     def _serve(self) -> int:
         cfg = self.config
-        assert self.backend.bus is not None
-        self.bus = self.backend.bus
-        self.loop = build_loop(cfg)
-        cart = self.backend.cart
-        truth = None
-        if cart is not None:  # the simulated plant's truth for telemetry and status
-
-            def truth() -> tuple[float, float, float, float]:
-                g_a, g_b = cart.gaps_m()
-                return (cart.x_m, cart.v_m_s, g_a, g_b)
-
-        self.ring = Telemetry(COLUMNS, max(1, round(10.0 / self.period)))
-        self.runner = Runner(
-            self.loop, self.backend.drives, self.period, self.ring, truth,
-            max_missed=cfg.drives.max_missed_feedback,
-        )  # fmt: skip
-        self.server = SocketServer(self.socket_path, self.dispatch)
-        self.clock = RealTimeClock(self.period)
+        self.build(RealTimeClock(self.period))
         notify = Notifier()
         report = rt.apply(cfg.daemon.fifo_priority or None, cfg.daemon.lock_memory, True)
         for warning in report.warnings:
@@ -138,11 +136,43 @@ class Daemon:
                 notify.stopping("stopping: disabling the drives")
         return 0
 
+    def build(self, clock: CycleClock) -> None:
+        """Core, runner, supervisor and socket on the opened ``self.backend``, timed by
+        ``clock`` (a LockstepClock in the tests that step the daemon cycle by cycle)."""
+        cfg = self.config
+        assert self.backend.bus is not None
+        self.bus = self.backend.bus
+        self.loop = build_loop(cfg)
+        cart = self.backend.cart
+        truth = None
+        if cart is not None:  # the simulated plant's truth for telemetry and status
+
+            def truth() -> tuple[float, float, float, float]:
+                g_a, g_b = cart.gaps_m()
+                return (cart.x_m, cart.v_m_s, g_a, g_b)
+
+        self.ring = Telemetry(COLUMNS, max(1, round(cfg.daemon.recorder_seconds / self.period)))
+        self.recorder = Recorder(resolve_state_dir(cfg.daemon.state_dir), COLUMNS)
+        self.dump_due: tuple[float, str, dict[str, object]] | None = None
+        d = cfg.daemon
+        self.supervisor = Supervisor(
+            cfg.supervisor, cfg.move.vmax, cfg.drives.mechanics().metres_per_count, self.period,
+            d.soft_min_m, d.soft_max_m,
+        )  # fmt: skip
+        self.runner = Runner(
+            self.loop, self.backend.drives, self.period, self.ring, truth,
+            max_missed=cfg.drives.max_missed_feedback, supervisor=self.supervisor,
+        )  # fmt: skip
+        self.handled: Fault | None = None  # the fault report the daemon has reacted to
+        self.server = SocketServer(self.socket_path, self.dispatch)
+        self.clock = clock
+
     def _on_signal(self, signum: int, frame: Any) -> None:
         self.stop_requested = True
 
     def _cycle_forever(self, notify: Notifier) -> None:
         clock = self.clock
+        assert isinstance(clock, RealTimeClock)
         clock.start()
         watchdog = notify.watchdog_interval_s
         next_watchdog = 0.0
@@ -151,14 +181,7 @@ class Daemon:
         stats = self.stats
         while True:
             timing = clock.wait_next()
-            t = timing.k * self.period
-            self.t_s = t
-            self.last_jitter_ns = timing.jitter_ns
-            started = time.monotonic_ns()
-            self.runner.cycle(t)
-            self.stats.record(timing.jitter_ns, time.monotonic_ns() - started, timing.skipped)
-            self._after_cycle(t)
-            self.server.service(clock.next_deadline_ns() - SERVICE_MARGIN_NS)
+            t = self.step(timing, clock.next_deadline_ns() - SERVICE_MARGIN_NS)
             if timing.k % 1000 == 0 and clock.next_deadline_ns() - time.monotonic_ns() > 400_000:
                 rt.collect_young()  # the GC is off in the cycle: young garbage goes here
             if watchdog and t >= next_watchdog:
@@ -198,9 +221,11 @@ class Daemon:
 
     @property
     def state(self) -> str:
-        if self.runner.fault is not None or self.bus.fault is not None:
+        if self.runner.report is not None or self.bus.fault is not None:
             return "faulted"
         states = {d.state for d in self.bus.drives}
+        if cia402.State.FAULT in states:
+            return "faulted"
         if states == {cia402.State.OPERATION_ENABLED}:
             return "moving" if self.moving else "holding"
         if cia402.State.QUICK_STOP_ACTIVE in states:
@@ -215,6 +240,28 @@ class Daemon:
         return abs(loop.x_meas - loop.target_m) <= tol and abs(loop.v_hat) < 1e-3
 
     def _after_cycle(self, t: float) -> None:
+        runner = self.runner
+        if self.dump_due is not None and t >= self.dump_due[0]:
+            _, cause, meta = self.dump_due
+            self.dump_due = None
+            path = self.recorder.start(cause, self.ring.snapshot(), meta)
+            log.info("flight recording", file=str(path), cause=cause)
+        if runner.report is not self.handled:
+            self._react(runner.report)
+        elif (
+            runner.report is not None
+            and not self.disabled_after
+            and (self.motion == "hold" or runner.torque_off)
+        ):
+            self.bus.disable()  # the planned quick stop is over (or cut short): drives off
+            self.disabled_after = True
+        a, b = self.bus.drives
+        drives_on = a.state is ENABLED and b.state is ENABLED
+        supervise = drives_on and not runner.torque_off
+        if supervise and not runner.supervise:
+            self.supervisor.reset()  # its history is stale: the cart may have been moved
+        runner.supervise = supervise
+        runner.moving = self.moving
         motion = self.motion
         if motion != "hold":
             if not self.moving:
@@ -234,6 +281,42 @@ class Daemon:
             if sub is not None and now >= client.next_notify_ns:
                 client.next_notify_ns = now + int(1e9 / sub["rate_hz"])
                 client.send(protocol.notification("telemetry", self._fields(sub["fields"])))
+
+    def step(self, timing: CycleTiming, service_until_ns: int) -> float:
+        """One cycle at ``timing``, then the work between cycles: the socket is served
+        until ``service_until_ns`` (time.monotonic_ns). Returns the cycle's time (s)."""
+        t = timing.k * self.period
+        self.t_s = t
+        self.last_jitter_ns = timing.jitter_ns
+        started = time.monotonic_ns()
+        self.runner.cycle(t)
+        self.stats.record(timing.jitter_ns, time.monotonic_ns() - started, timing.skipped)
+        if timing.skipped and self.runner.supervise:
+            streak = self.supervisor.overruns(timing.k, timing.skipped)
+            if streak is not None:
+                self.runner.trip(streak)
+        self._after_cycle(t)
+        self.server.service(service_until_ns)
+        if self.recorder.busy:  # a flight recording is written in what is left
+            self.recorder.step(service_until_ns)
+        return t
+
+    def _react(self, report: Fault | None) -> None:
+        """A new fault: a planned quick stop (drives healthy) or torque off (it already
+        is, in the runner), then the drives disabled; logged once, between cycles."""
+        self.handled = report
+        if report is None:
+            return
+        log.error("fault", **report.as_dict())
+        # the recording closes half a second later: it shows the reaction too
+        self.dump_due = (self.t_s + POST_FAULT_S, report.cause, self._fault_meta("fault"))
+        self.disabled_after = False
+        if report.reaction == STOP and self.moving:
+            self._stop(report.cause, self.quickstop_limits, "quickstop")
+        else:
+            self._hold_here()
+            self.bus.disable()
+            self.disabled_after = True
 
     def _guard_track(self, t: float) -> None:
         loop = self.loop
@@ -255,21 +338,23 @@ class Daemon:
             log.warning("track ended with a planned stop", reason=why, t=t)
             self._stop(why)
 
-    def _stop(self, reason: str) -> dict[str, Any]:
+    def _stop(
+        self, reason: str, limits: Limits | None = None, motion: str = "stop"
+    ) -> dict[str, Any]:
         """A planned stop from the reference's state at the next cycle, within the move
-        limits; a move that would reach rest sooner by itself is left to finish."""
+        limits (or ``limits``); a move that would reach rest sooner is left to finish."""
         loop = self.loop
         ref = loop.reference
         t0 = self.t_s + self.period
         if ref is None or not self.moving:
             return {"stopped": True, "position": loop.target_m, "duration": 0.0}
         state = ref.sample(t0 - loop.ref_t0_s)
-        traj = plan_stop(state, self.config.move.limits())
+        traj = plan_stop(state, limits or self.config.move.limits())
         remaining = loop.ref_end_s - t0
-        if self.motion in ("move", "stop") and remaining <= traj.duration:
+        if self.motion in ("move", "stop", "quickstop") and remaining <= traj.duration:
             return {"stopped": False, "position": loop.target_m, "duration": max(remaining, 0.0)}
         loop.follow(traj, t0, traj.duration, traj.end[0])
-        self.motion = "stop"
+        self.motion = motion
         self.track_guard = None
         self.stop_reason = reason
         return {"stopped": False, "position": traj.end[0], "duration": traj.duration}
@@ -314,7 +399,12 @@ class Daemon:
             raise RpcError(protocol.NOT_ENABLED, f"drives are {state}; send enable first")
 
     def _fault(self) -> str | None:
-        return self.runner.fault or self.bus.fault
+        cause = self.runner.fault or self.bus.fault
+        if cause is None:
+            nodes = [str(d.node_id) for d in self.bus.drives if d.state is cia402.State.FAULT]
+            if nodes:
+                cause = f"node {', '.join(nodes)} in CiA 402 FAULT (send reset)"
+        return cause
 
     def _rpc_move(self, p: dict[str, Any]) -> Any:
         self._require_enabled()
@@ -380,8 +470,9 @@ class Daemon:
         return {"state": "quickstop"}
 
     def _rpc_enable(self, p: dict[str, Any]) -> Any:
-        if self._fault() is not None:
-            raise RpcError(protocol.FAULTED, f"faulted: {self._fault()}; send reset first")
+        latched = self.runner.fault or self.bus.fault  # a drive still in FAULT after a
+        if latched is not None:  # reset is walked out of it by the enable itself
+            raise RpcError(protocol.FAULTED, f"faulted: {latched}; send reset first")
         self._hold_here()
         self.bus.enable()
         return {"state": "enabling"}
@@ -392,11 +483,59 @@ class Daemon:
         return {"state": "disabling"}
 
     def _rpc_reset(self, p: dict[str, Any]) -> Any:
-        self.bus.reset()
-        self.runner.fault = None
-        self.runner.missed_in_row = 0
-        self._hold_here()
-        return {"state": "disabled"}
+        """Clear the fault; it comes back at once if its cause has not gone.
+
+        After a lost heartbeat, a bus-off or a reboot the drives' set-up cannot be
+        trusted (an EPOS refuses fault reset after a heartbeat error until NMT reset
+        communication, which puts its PDO mapping and heartbeats back to defaults): NMT
+        reset communication, then the whole SDO set-up with its read-back, again. That
+        blocks the cycle for the set-up's SDO exchanges (the drives are disabled)."""
+        cleared = self.runner.report
+        bus = self.bus
+        in_fault = [d.node_id for d in bus.drives if d.state is cia402.State.FAULT]
+        if cleared is None and bus.fault is None and not in_fault:
+            return {"state": self.state, "cleared": None, "notes": ["no fault to reset"]}
+        if self.moving:
+            raise RpcError(protocol.BUSY, "the quick stop is still running; reset after it")
+        notes: list[str] = []
+        if bus.needs_setup or any(d.rebooted for d in bus.drives):
+            notes = self._resetup()
+        bus.reset()
+        self.runner.clear_fault()
+        self.handled = None
+        self.loop.restart()  # holds where the next measurement says the cart is
+        self.runner.pid = self.loop.inner_pid
+        self.motion = "hold"
+        self.track_guard = None
+        return {"state": "disabled", "cleared": cleared.as_dict() if cleared else None,
+                "notes": notes}  # fmt: skip
+
+    def _resetup(self) -> list[str]:
+        bus, cfg = self.bus, self.config
+        notes = []
+        for d in bus.drives:
+            if d.rebooted:
+                notes.append(f"node {d.node_id} rebooted: its encoder restarted from 0, so "
+                             "the position is not homed: set_position at your mark")  # fmt: skip
+        log.warning("resetting communication and setting the drives up again",
+                    nodes=[d.node_id for d in bus.drives])  # fmt: skip
+        raw = bus.bus
+        sim = self.backend.sim
+        try:
+            for d in bus.drives:
+                raw.send(can.Message(arbitration_id=0x000, data=bytes((0x82, d.node_id)),
+                                     is_extended_id=False))  # fmt: skip
+            if sim is not None:
+                sim.pump()
+            configure_over_sdo(raw, sim, cfg, None, None)
+        except Exception as exc:  # the cause has not gone: stay faulted, say why
+            raise RpcError(protocol.FAULTED, f"the drives' set-up failed: {exc}") from exc
+        while raw.recv(0.0) is not None:  # our reset's boot-ups and the set-up's answers
+            pass
+        bus.needs_setup = False
+        for d in bus.drives:
+            d.rebooted = False
+        return notes
 
     def _rpc_set_position(self, p: dict[str, Any]) -> Any:
         if self.moving:
@@ -407,6 +546,29 @@ class Daemon:
         loop.hold(p["position"])
         loop.cascade.reset()
         return {"position": p["position"]}
+
+    def _fault_meta(self, trigger: str) -> dict[str, object]:
+        loop, report = self.loop, self.runner.report
+        meta: dict[str, object] = {
+            "trigger": trigger, "cycle": self.runner.k, "t": self.t_s, "state": self.state,
+            "motion": self.motion, "period_s": self.period, "x_meas": loop.x_meas,
+            "v_hat": loop.v_hat, "x_ref": loop.x_ref, "target_m": loop.target_m,
+            "tau_a_nm": loop.tau_a_nm, "tau_b_nm": loop.tau_b_nm,
+            "missed_feedback": self.runner.missed_total,
+        }  # fmt: skip
+        if report is not None:
+            meta.update({"fault_kind": report.kind, "fault_cycle": report.cycle,
+                         "fault_reaction": report.reaction})  # fmt: skip
+            meta.update({f"fault.{k}": v for k, v in report.values.items()})
+        return meta
+
+    def _rpc_faults(self, p: dict[str, Any]) -> Any:
+        return self.recorder.faults(limit=100)
+
+    def _rpc_dump(self, p: dict[str, Any]) -> Any:
+        cause = p["reason"] or "requested"
+        path = self.recorder.start(cause, self.ring.snapshot(), self._fault_meta("request"))
+        return {"file": str(path)}
 
     def _rpc_status(self, p: dict[str, Any]) -> Any:
         return self._status()
@@ -428,7 +590,11 @@ class Daemon:
         self.motion = "hold"
         self.track_guard = None
         loop = self.loop
-        loop.hold(loop.x_meas)
+        if loop.initialised:
+            loop.hold(loop.x_meas)
+        else:  # no measurement since a restart: the next step holds where the cart is
+            loop.reference = None
+            loop.has_target = False
         loop.cascade.reset()
 
     # -- reports --------------------------------------------------------------------------
@@ -451,6 +617,7 @@ class Daemon:
             "stop_reason": self.stop_reason,
             "settled": self.settled_since is not None,
             "fault": self._fault(),
+            "fault_detail": self.runner.report.as_dict() if self.runner.report else None,
             "true_position": cart.x_m if cart is not None else None,  # simulated only
             "drives": [
                 {"node": d.node_id, "state": cia402.State(d.state).name,

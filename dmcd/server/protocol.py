@@ -199,58 +199,84 @@ class LineBuffer:
 
     def feed(self, data: bytes) -> list[bytes | LineTooLong]:
         """The lines completed by ``data`` (without ``\\n`` or ``\\r\\n``; blank ones skipped),
-        with one :class:`LineTooLong` in place of each line over the limit."""
+        with one :class:`LineTooLong` in place of each line over the limit.
+
+        Linear and mostly in C (one ``split``): 64 KiB of short lines take well under a
+        millisecond, not the tens of milliseconds of a loop over the lines in Python."""
+        limit = self.max_line_bytes
         out: list[bytes | LineTooLong] = []
-        start = 0
-        while (end := data.find(b"\n", start)) >= 0:
-            if self._discarding:
+        end = data.find(b"\n")
+        if end < 0:
+            tail = data
+        else:
+            first = data[:end]  # ends the line begun in earlier data, if any
+            if self._discarding:  # the end of an oversized line: dropped
                 self._discarding = False
             else:
-                self._complete(data, start, end, out)
-            start = end + 1
-        if not self._discarding and start < len(data):
-            size = len(self._pending) + len(data) - start
-            limit = self.max_line_bytes
-            if size > limit + 1 or (size == limit + 1 and data[-1] != 0x0D):
+                if self._pending:
+                    self._pending += first
+                    first = bytes(self._pending)
+                    self._pending.clear()
+                if first.endswith(b"\r"):
+                    first = first[:-1]
+                if len(first) > limit:
+                    out.append(LineTooLong(limit))
+                elif first.strip():
+                    out.append(first)
+            rest = data[end + 1 :]
+            if b"\r\n" in rest:
+                rest = rest.replace(b"\r\n", b"\n")  # one \r before each \n, as a line's end
+            pieces = rest.split(b"\n")
+            tail = pieces.pop()  # what follows the last newline
+            if pieces and max(map(len, pieces)) <= limit:
+                out += [line for line in pieces if line.strip()]
+            elif pieces:
+                out += [
+                    LineTooLong(limit) if len(line) > limit else line
+                    for line in pieces
+                    if len(line) > limit or line.strip()
+                ]
+        if tail and not self._discarding:
+            size = len(self._pending) + len(tail)
+            if size > limit + 1 or (size == limit + 1 and tail[-1] != 0x0D):
                 out.append(LineTooLong(limit))
                 self._pending.clear()
                 self._discarding = True
             else:
-                self._pending += data[start:]
+                self._pending += tail
         return out
-
-    def _complete(self, data: bytes, start: int, end: int, out: list[bytes | LineTooLong]) -> None:
-        pending = self._pending
-        # The line's last byte: in data, else the pending part's (-1: the line is empty).
-        last = data[end - 1] if end > start else (pending[-1] if pending else -1)
-        cr = last == 0x0D
-        if len(pending) + end - start - cr > self.max_line_bytes:
-            out.append(LineTooLong(self.max_line_bytes))
-            pending.clear()
-            return
-        line = bytes(pending) + data[start:end] if pending else data[start:end]
-        pending.clear()
-        if cr:
-            line = line[:-1]
-        if line.strip():
-            out.append(line)
 
 
 # -- parsing --------------------------------------------------------------------------------
 
-# A JSON string, or the unterminated rest of one (then the line is invalid JSON anyway):
-# the closing quote is optional so that a match never fails, which keeps the scan linear.
-_STRING = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"?', re.DOTALL)
-_NOT_BRACKET = re.compile(r"[^\[\]{}]+")
-_DELTA = {"[": 1, "{": 1, "]": -1, "}": -1}
+# Strings are skipped on the UTF-8 bytes (no byte of a multi-byte character is a quote, a
+# backslash or a bracket) with C-speed replace and split, not a regular expression (one
+# match per string: 1 ms for 10 000 strings): escaped backslashes then escaped quotes go,
+# then every other piece between quotes is outside the strings. An unterminated string runs
+# to the end, and a backslash outside a string may be miscounted: the line is not JSON.
+_NOT_BRACKETS = bytes(sorted(set(range(256)) - set(b"[]{}")))
+_STEPS = bytes.maketrans(b"[{]}", b"\x01\x01\xff\xff")  # +1, +1, -1, -1 as int8
+_DELTA = {ord("["): 1, ord("{"): 1, ord("]"): -1, ord("}"): -1}
 _MEMBERS = frozenset({"jsonrpc", "method", "params", "id"})
 _ABSENT: Any = object()
 
 
-def nesting_depth(text: str) -> int:
-    """Deepest nesting of ``[`` and ``{`` outside strings; linear time, no recursion."""
-    brackets = _NOT_BRACKET.sub("", _STRING.sub("", text))
-    return max(accumulate(map(_DELTA.__getitem__, brackets)), default=0)
+def nesting_depth(text: str | bytes) -> int:
+    """Deepest nesting of ``[`` and ``{`` outside strings; linear time, no recursion, and
+    C speed (a 64 KiB line of brackets in well under a millisecond: it is checked between
+    two cycles)."""
+    raw = text.encode("utf-8", "surrogatepass") if isinstance(text, str) else text
+    if b'\\"' in raw:  # an escaped quote (or an escaped backslash, then a closing quote)
+        raw = raw.replace(b"\\\\", b"").replace(b'\\"', b"")
+    if b'"' in raw:
+        raw = b"".join(raw.split(b'"')[::2])
+    brackets = raw.translate(None, _NOT_BRACKETS)
+    if len(brackets) <= 256:
+        return max(accumulate(map(_DELTA.__getitem__, brackets)), default=0)
+    import numpy as np  # only for lines with hundreds of brackets
+
+    steps = np.frombuffer(brackets.translate(_STEPS), dtype=np.int8)
+    return int(steps.cumsum(dtype=np.int64 if len(steps) >= 1 << 31 else np.int32).max())
 
 
 def parse_line(line: bytes) -> Parsed:
@@ -261,7 +287,8 @@ def parse_line(line: bytes) -> Parsed:
         text = line.decode("utf-8")
     except UnicodeDecodeError as exc:
         return ErrorResponse(None, RpcError(PARSE_ERROR, f"invalid UTF-8 at byte {exc.start}"))
-    if nesting_depth(text) > MAX_DEPTH:
+    # depth <= openers: most lines need no scan
+    if line.count(b"[") + line.count(b"{") > MAX_DEPTH and nesting_depth(line) > MAX_DEPTH:
         return ErrorResponse(
             None, RpcError(PARSE_ERROR, f"JSON nested deeper than {MAX_DEPTH} levels")
         )
@@ -455,6 +482,21 @@ def _fields_param() -> Param:
 
 _NONE: Mapping[str, Param] = MappingProxyType({})
 
+MAX_REASON_CHARS: Final = 200
+"""Longest ``dump`` reason."""
+
+
+def _text(max_chars: int) -> Param:
+    expected = f"a string of at most {max_chars} characters"
+
+    def check(field: str, value: Any) -> str:
+        if not isinstance(value, str) or len(value) > max_chars:
+            raise _invalid(field, expected, value)
+        return value
+
+    return Param(expected, check, required=False)
+
+
 SCHEMAS: Mapping[str, Mapping[str, Param]] = MappingProxyType(
     {
         "move": MappingProxyType(
@@ -489,6 +531,8 @@ SCHEMAS: Mapping[str, Mapping[str, Param]] = MappingProxyType(
         ),
         "unsubscribe": _NONE,
         "wait": MappingProxyType({"until": _choice(WAIT_UNTIL), "timeout": _number("timeout")}),
+        "faults": _NONE,
+        "dump": MappingProxyType({"reason": _text(MAX_REASON_CHARS)}),
     }
 )
 """Each method's parameters, in the order they are checked."""

@@ -1,0 +1,431 @@
+"""Fault injection on the simulated drives, against the daemon stepped in lockstep.
+
+The daemon (``dmcd.server.daemon.Daemon``) runs its real cycle, supervisor and fault
+reactions over the in-process virtual bus with the simulated EPOS3 drives; the clock is a
+LockstepClock, so every figure is a count of cycles and every run is repeatable. Methods
+are called through the daemon's own dispatch, as the socket would.
+
+For each fault: detected within a stated number of cycles, the torque zero (or a planned
+quick stop), the right cause reported, ``reset`` recovering once the cause is gone, and
+the daemon never raising.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from dmcd.config import apply_overrides
+from dmcd.drives import cia402
+from dmcd.runtime.backends import open_backend
+from dmcd.runtime.clock import LockstepClock
+from dmcd.runtime.recorder import read_recording
+from dmcd.schema import Config
+from dmcd.server.daemon import Daemon
+from dmcd.server.protocol import Request, RpcError
+from dmcd.sim import SimulatedCart
+
+
+class Harness:
+    """A daemon stepped cycle by cycle; ``call`` runs a JSON-RPC method as the socket would."""
+
+    def __init__(self, tmp_path: Path, overrides: list[str]) -> None:
+        self.state_dir = tmp_path / "state"
+        config = apply_overrides(
+            Config(), ["daemon.fifo_priority=0", f"daemon.state_dir={self.state_dir}", *overrides]
+        )
+        self.daemon = Daemon(config, str(tmp_path / "dmcd.sock"))
+        self.daemon.backend = open_backend(config, 0.05)
+        self.clock = LockstepClock(config.period_s)
+        self.daemon.build(self.clock)
+        self.clock.start()
+        assert self.daemon.backend.sim is not None
+        self.sim: SimulatedCart = self.daemon.backend.sim
+        self.next_id = 0
+
+    def cycles(self, n: int) -> None:
+        for _ in range(n):  # the recorder writes in 0.3 ms of (real) spare time per cycle
+            self.daemon.step(self.clock.wait_next(), time.monotonic_ns() + 300_000)
+
+    def until(self, what: Any, limit: int) -> int:
+        """Cycles until ``what()`` holds (at most ``limit``; fails beyond)."""
+        for k in range(limit + 1):
+            if what():
+                return k
+            self.cycles(1)
+        raise AssertionError(f"not within {limit} cycles: {self.status()}")
+
+    def call(self, method: str, **params: Any) -> Any:
+        self.next_id += 1
+        return self.daemon.dispatch(None, Request(self.next_id, method, params, False))  # type: ignore[arg-type]
+
+    def status(self) -> dict[str, Any]:
+        result: dict[str, Any] = self.call("status")
+        return result
+
+    def torques_nm(self) -> list[float]:
+        return [d.torque_nm for d in self.sim.drives]
+
+    def recording(self, kind_words: str) -> dict[str, Any]:
+        """The flight recording of the fault: written within 2 s of cycles, header parsed."""
+
+        def found() -> dict[str, Any] | None:
+            for rec in self.call("faults")["recordings"]:
+                if kind_words in rec["cause"]:
+                    return dict(rec)
+            return None
+
+        deadline = time.monotonic() + 10.0  # its fsync runs on a thread: wall-clock bound
+        while (rec := found()) is None:
+            assert time.monotonic() < deadline, self.call("faults")
+            self.cycles(10)
+            time.sleep(0.002)
+        header, columns, rows = read_recording(self.state_dir / rec["file"])
+        assert columns[0] == "t" and header["trigger"] == "fault"
+        fault_t = float(header["t"])  # the cycle the daemon reacted in
+        assert rows[0][0] <= fault_t - 0.25  # what led to it ...
+        assert rows[-1][0] >= fault_t + 0.45  # ... and half a second of the reaction
+        assert len(rows) == round((rows[-1][0] - rows[0][0]) / 1e-3) + 1  # every cycle
+        return rec
+
+    def close(self) -> None:
+        self.daemon.recorder.drain(5.0)
+        self.daemon.recorder.close()
+        self.daemon.server.close()
+        self.daemon.backend.close()
+
+
+@pytest.fixture
+def harness(tmp_path: Path) -> Iterator[Harness]:
+    h = Harness(tmp_path, [])
+    try:
+        h.cycles(300)  # enabled and holding
+        assert h.status()["state"] == "holding"
+        yield h
+    finally:
+        h.close()
+
+
+def moving(h: Harness, to: float = 0.1) -> None:
+    """A move under way: 1.5 s into the 5 cm move, at about 20 mm/s."""
+    h.call("move", position=to)
+    h.cycles(1500)
+    assert h.status()["state"] == "moving"
+
+
+def recover(h: Harness) -> None:
+    """reset, enable, hold: the fault is gone and the cart is controlled again."""
+    cleared = h.call("reset")
+    assert cleared["cleared"] is not None
+    h.cycles(50)
+    assert h.status()["state"] == "disabled", h.status()
+    h.call("enable")
+    h.until(lambda: h.status()["state"] == "holding", 200)
+    h.cycles(500)
+    status = h.status()
+    assert status["state"] == "holding" and status["fault"] is None
+    assert abs(status["position"] - status["target"]) < 1e-5
+
+
+def detected(k: int, h: Harness) -> None:
+    """The figure for the README's reliability table (``pytest -s`` shows it)."""
+    d = h.status()["fault_detail"]
+    print(f"\nFAULT {d['kind']}: detected {k} cycles after the injection, reaction "
+          f"{d['reaction']}: {d['cause']}")  # fmt: skip
+
+
+def faulted(h: Harness, kind: str) -> dict[str, Any]:
+    """Right after detection: the fault's kind, and its reaction under way at once."""
+    status = h.status()
+    assert status["state"] == "faulted", status
+    detail: dict[str, Any] = status["fault_detail"]
+    assert detail["kind"] == kind, detail
+    if kind == "bus":  # nothing gets through: the drives' heartbeat consumers (0.5 s)
+        k = h.until(lambda: h.torques_nm() == [0.0, 0.0], 600)
+        print(f"bus-off: the drives took the torque off themselves after {k} cycles")
+    elif detail["reaction"] == "off":
+        h.cycles(2)  # the next RPDOs carry zero, applied at the next SYNC
+        assert h.torques_nm() == [0.0, 0.0]
+        h.cycles(5)  # the CiA 402 walk down: disable voltage
+        assert all(d.state != cia402.State.OPERATION_ENABLED for d in h.sim.drives)
+    else:
+        assert status["motion"] in ("quickstop", "hold"), status
+        if status["motion"] == "quickstop":
+            assert all(d.state == cia402.State.OPERATION_ENABLED for d in h.sim.drives)
+            h.until(lambda: h.status()["motion"] == "hold", 10_000)
+        h.cycles(5)
+        assert all(d.state != cia402.State.OPERATION_ENABLED for d in h.sim.drives)
+        assert h.torques_nm() == [0.0, 0.0]
+    return detail
+
+
+def test_dropped_tpdos_take_the_torque_off_after_three_cycles(harness: Harness) -> None:
+    h = harness
+    moving(h)
+    drive = h.sim.drives[0]
+    drive.faults.drop_tpdos = 10**9  # the drive keeps answering nothing
+    k = h.until(lambda: h.status()["state"] == "faulted", 10)
+    detected(k, h)
+    assert k <= 4  # three missed cycles, then the fault (plus one to see it)
+    detail = faulted(h, "feedback_missing")
+    assert "3 cycles in a row" in detail["cause"]
+    h.recording("feedback missing")
+    h.cycles(3)
+    assert h.torques_nm() == [0.0, 0.0]
+    assert all(d.state != cia402.State.OPERATION_ENABLED for d in h.sim.drives)
+    with pytest.raises(RpcError, match="faulted"):
+        h.call("move", position=0.0)
+    drive.faults.drop_tpdos = 0  # the cause is gone
+    recover(h)
+
+
+def test_both_encoders_frozen_are_stale_feedback(harness: Harness) -> None:
+    h = harness
+    moving(h)
+    for drive in h.sim.drives:
+        drive.faults.freeze_encoder = True
+    k = h.until(lambda: h.status()["state"] == "faulted", 100)
+    detected(k, h)
+    # the following error trips first (a quick stop), the frozen counts then escalate
+    first = h.status()["fault_detail"]
+    assert first["kind"] in ("encoder_frozen", "following_error"), first
+    h.until(lambda: h.status()["fault_detail"]["reaction"] == "off", 60)
+    detail = h.status()["fault_detail"]
+    assert detail["kind"] in ("encoder_frozen", "following_error"), detail
+    h.cycles(2)
+    assert h.torques_nm() == [0.0, 0.0]
+    # dead feedback: the controller pushes until the frozen counts trip (20 cycles at
+    # >= 5 mm/s reference speed); the cart has sped up from 20 to ~100 mm/s by then
+    assert abs(h.sim.cart.v_m_s) < 0.15
+    h.recording("")
+    for drive in h.sim.drives:
+        drive.faults.freeze_encoder = False
+    recover(h)
+
+
+def test_a_frozen_encoder_is_stale_feedback(harness: Harness) -> None:
+    h = harness
+    moving(h)
+    h.sim.drives[1].faults.freeze_encoder = True
+    # the other motor moves on: the disagreement or the frozen count trips first
+    k = h.until(lambda: h.status()["state"] == "faulted", 150)
+    detected(k, h)
+    detail = h.status()["fault_detail"]
+    assert detail["kind"] in ("encoder_frozen", "encoder_disagreement"), detail
+    assert detail["reaction"] == "off"
+    h.recording("encoder")
+    h.cycles(3)
+    assert h.torques_nm() == [0.0, 0.0]
+    h.sim.drives[1].faults.freeze_encoder = False
+    recover(h)
+
+
+def test_an_encoder_jump_is_garbage_feedback(harness: Harness) -> None:
+    h = harness
+    h.sim.drives[0].jump_encoder(4096)  # half a motor turn lost at once
+    k = h.until(lambda: h.status()["state"] == "faulted", 3)
+    detected(k, h)
+    assert k <= 2
+    detail = faulted(h, "encoder_jump")
+    assert "4096" in detail["cause"] and detail["reaction"] == "off"
+    h.recording("jumped")
+    h.cycles(3)
+    assert h.torques_nm() == [0.0, 0.0]
+    # the offset stays (a real jump does not undo itself); reset re-reads the position
+    recover(h)
+
+
+def test_a_drive_fault_with_emcy_takes_the_torque_off(harness: Harness) -> None:
+    h = harness
+    moving(h)
+    h.sim.drives[1].raise_fault(0x2310)  # overcurrent
+    k = h.until(lambda: h.status()["state"] == "faulted", 3)
+    detected(k, h)
+    assert k <= 2
+    detail = faulted(h, "emcy")
+    assert "EMCY 0x2310" in detail["cause"] and "node 2" in detail["cause"]
+    h.recording("EMCY 0x2310")
+    h.cycles(3)
+    assert h.torques_nm() == [0.0, 0.0]
+    recover(h)  # fault reset: the simulated drive clears its error
+
+
+def test_following_error_beyond_the_limit_is_a_planned_quick_stop(harness: Harness) -> None:
+    h = harness
+    moving(h)
+    # the cart jams: friction far beyond what the motors can give (2 x 250 N)
+    free = h.sim.cart.params
+    h.sim.cart.params = replace(free, coulomb_n=5e3, static_n=5e3)
+    k = h.until(lambda: h.status()["state"] == "faulted", 200)
+    detected(k, h)
+    detail = faulted(h, "following_error")
+    assert detail["reaction"] == "stop"
+    h.recording("following error")
+    h.sim.cart.params = free
+    h.until(lambda: h.status()["motion"] == "hold", 5000)
+    h.cycles(5)
+    assert all(d.state != cia402.State.OPERATION_ENABLED for d in h.sim.drives)
+    recover(h)
+
+
+def test_a_non_finite_value_in_the_core_takes_the_torque_off(harness: Harness) -> None:
+    h = harness
+    h.daemon.loop.offset_m = math.nan  # as a corrupted state would
+    k = h.until(lambda: h.status()["state"] == "faulted", 2)
+    detected(k, h)
+    assert k <= 1
+    faulted(h, "non_finite")
+    h.recording("non-finite")
+    h.cycles(3)
+    assert h.torques_nm() == [0.0, 0.0]
+    h.daemon.loop.offset_m = 0.0
+    recover(h)
+
+
+def test_a_lost_drive_heartbeat_is_seen_and_ends_in_torque_off(harness: Harness) -> None:
+    h = harness
+    moving(h)
+    h.sim.drives[0].faults.mute_heartbeat = True
+    # producer every 100 ms, lost after 2.5 periods: 250 ms (+ the last beat's phase)
+    k = h.until(lambda: h.status()["state"] == "faulted", 400)
+    detected(k, h)
+    assert k <= 351
+    detail = faulted(h, "heartbeat")
+    assert "node 1: heartbeat lost" in detail["cause"]
+    h.recording("heartbeat lost")
+    h.cycles(3)
+    assert h.torques_nm() == [0.0, 0.0]
+    h.sim.drives[0].faults.mute_heartbeat = False
+    recover(h)
+
+
+def test_bus_off_takes_the_torque_off_and_reset_sets_the_drives_up_again(
+    harness: Harness,
+) -> None:
+    h = harness
+    moving(h)
+    h.sim.bus_off()
+    k = h.until(lambda: h.status()["state"] == "faulted", 3)
+    detected(k, h)
+    assert k <= 1
+    detail = faulted(h, "bus")
+    assert "bus-off" in detail["cause"]
+    h.recording("bus-off")
+    h.cycles(1000)  # dead bus: the drives' heartbeat consumers apply 0x6007 by themselves
+    assert all(d.torque_nm == 0.0 for d in h.sim.drives)
+    h.sim.bus_on()
+    recover(h)  # NMT reset communication + the SDO set-up again, then enable
+
+
+def test_a_drive_reboot_mid_run_is_a_fault_and_reset_sets_it_up_again(harness: Harness) -> None:
+    h = harness
+    moving(h)
+    h.sim.drives[1].reboot()
+    k = h.until(lambda: h.status()["state"] == "faulted", 3)
+    detected(k, h)
+    assert k <= 1
+    detail = faulted(h, "reboot")
+    assert "node 2: rebooted" in detail["cause"]
+    h.recording("rebooted")
+    h.cycles(3)
+    assert h.torques_nm() == [0.0, 0.0]
+    recover(h)  # its PDO mapping and heartbeat set-up are gone: set up again over SDO
+
+
+def test_tpdos_delayed_past_the_deadline_are_late_never_fresh(harness: Harness) -> None:
+    h = harness
+    moving(h)
+    h.sim.drives[0].faults.delay_tpdo_syncs = 1  # every answer comes a cycle late
+    k = h.until(lambda: h.status()["state"] == "faulted", 10)
+    detected(k, h)
+    assert k <= 4
+    detail = faulted(h, "feedback_missing")
+    assert h.status()["bus_anomalies"].get("late_tpdo", 0) >= 2
+    h.recording("feedback missing")
+    h.cycles(3)
+    assert h.torques_nm() == [0.0, 0.0]
+    h.sim.drives[0].faults.delay_tpdo_syncs = 0
+    recover(h)
+    assert detail["reaction"] == "off"
+
+
+def test_a_fault_during_the_quick_stop_takes_the_torque_off(harness: Harness) -> None:
+    h = harness
+    moving(h)
+    free = h.sim.cart.params
+    h.sim.cart.params = replace(free, coulomb_n=5e3, static_n=5e3)  # jammed
+    h.until(lambda: h.status()["state"] == "faulted", 200)
+    assert h.status()["motion"] == "quickstop"
+    h.sim.drives[0].jump_encoder(100_000)  # garbage while stopping
+    h.until(lambda: h.status()["fault_detail"]["reaction"] == "off", 3)
+    detail = h.status()["fault_detail"]
+    assert detail["kind"] == "encoder_jump" and detail["cause"].startswith("during the quick")
+    h.cycles(2)
+    assert h.torques_nm() == [0.0, 0.0]
+    h.sim.cart.params = free
+
+
+def test_reset_while_the_cause_persists_faults_again(harness: Harness) -> None:
+    h = harness
+    h.sim.drives[0].faults.drop_tpdos = 10**9
+    h.until(lambda: h.status()["state"] == "faulted", 10)
+    h.call("reset")
+    h.until(lambda: h.status()["state"] == "faulted", 10)
+    assert h.status()["fault_detail"]["kind"] == "feedback_missing"
+    h.sim.drives[0].faults.drop_tpdos = 0
+    recover(h)
+
+
+def test_reset_and_enable_in_one_breath_hold_where_the_cart_is(harness: Harness) -> None:
+    h = harness
+    h.sim.drives[1].raise_fault(0x2310)
+    h.until(lambda: h.status()["state"] == "faulted", 3)
+    h.cycles(10)
+    where = h.sim.cart.x_m
+    h.call("reset")
+    h.call("enable")  # in the same service window: no measurement since the reset yet
+    h.until(lambda: h.status()["state"] == "holding", 300)
+    h.cycles(300)
+    status = h.status()
+    assert status["state"] == "holding" and abs(status["target"] - where) < 1e-4, status
+    assert abs(h.sim.cart.x_m - where) < 1e-4
+
+
+def test_reset_without_a_fault_does_nothing_and_not_mid_quick_stop(harness: Harness) -> None:
+    h = harness
+    moving(h)
+    assert h.call("reset")["cleared"] is None
+    assert h.status()["state"] == "moving"  # not disabled mid-move
+    free = h.sim.cart.params
+    h.sim.cart.params = replace(free, coulomb_n=5e3, static_n=5e3)
+    h.until(lambda: h.status()["state"] == "faulted", 200)
+    with pytest.raises(RpcError, match="quick stop"):
+        h.call("reset")
+    h.sim.cart.params = free
+
+
+def test_a_slow_reboot_after_missing_feedback_still_sets_the_drive_up(
+    harness: Harness,
+) -> None:
+    h = harness
+    moving(h)
+    h.sim.drives[1].faults.drop_tpdos = 10**9  # silent first, as a rebooting EPOS is
+    h.until(lambda: h.status()["state"] == "faulted", 10)
+    assert h.status()["fault_detail"]["kind"] == "feedback_missing"
+    h.cycles(100)
+    h.sim.drives[1].faults.drop_tpdos = 0
+    h.sim.drives[1].reboot()  # then its boot-up
+    h.cycles(5)
+    result = h.call("reset")
+    assert any("node 2 rebooted" in note for note in result["notes"]), result
+    h.cycles(50)
+    h.call("enable")
+    h.until(lambda: h.status()["state"] == "holding", 300)
+    h.cycles(300)
+    assert h.status()["state"] == "holding"
