@@ -264,9 +264,15 @@ def test_following_error_beyond_the_limit_is_a_planned_quick_stop(harness: Harne
     h.sim.cart.params = replace(free, coulomb_n=5e3, static_n=5e3)
     k = h.until(lambda: h.status()["state"] == "faulted", 200)
     detected(k, h)
-    detail = faulted(h, "following_error")
+    detail = faulted(h, "following_error")  # a quick stop first ...
     assert detail["reaction"] == "stop"
-    h.recording("following error")
+    # ... which the jammed cart cannot follow either: twice the limit → torque off
+    final = h.status()["fault_detail"]
+    assert final["reaction"] == "off" and final["cause"].startswith("during the quick stop")
+    print(f"jam: escalated to torque off {final['cycle'] - detail['cycle']} cycles later")
+    h.recording("during the quick stop")
+    first = [r for r in h.call("faults")["recordings"] if r["cause"] == detail["cause"]]
+    assert len(first) == 1  # the first fault's recording is kept, cut at the escalation
     h.sim.cart.params = free
     h.until(lambda: h.status()["motion"] == "hold", 5000)
     h.cycles(5)

@@ -115,6 +115,7 @@ class Daemon:
             log.info("drives disabled, NMT stopped")
             recorder = getattr(self, "recorder", None)
             if recorder is not None:  # a fault recorded just before the end is kept
+                self._start_due_dump()
                 recorder.drain(5.0)
                 recorder.close()
 
@@ -242,10 +243,7 @@ class Daemon:
     def _after_cycle(self, t: float) -> None:
         runner = self.runner
         if self.dump_due is not None and t >= self.dump_due[0]:
-            _, cause, meta = self.dump_due
-            self.dump_due = None
-            path = self.recorder.start(cause, self.ring.snapshot(), meta)
-            log.info("flight recording", file=str(path), cause=cause)
+            self._start_due_dump()
         if runner.report is not self.handled:
             self._react(runner.report)
         elif (
@@ -301,6 +299,13 @@ class Daemon:
             self.recorder.step(service_until_ns)
         return t
 
+    def _start_due_dump(self) -> None:
+        if self.dump_due is not None:
+            _, cause, meta = self.dump_due
+            self.dump_due = None
+            path = self.recorder.start(cause, self.ring.snapshot(), meta)
+            log.info("flight recording", file=str(path), cause=cause)
+
     def _react(self, report: Fault | None) -> None:
         """A new fault: a planned quick stop (drives healthy) or torque off (it already
         is, in the runner), then the drives disabled; logged once, between cycles."""
@@ -308,6 +313,7 @@ class Daemon:
         if report is None:
             return
         log.error("fault", **report.as_dict())
+        self._start_due_dump()  # an earlier fault's recording (an escalation) is kept
         # the recording closes half a second later: it shows the reaction too
         self.dump_due = (self.t_s + POST_FAULT_S, report.cause, self._fault_meta("fault"))
         self.disabled_after = False
