@@ -94,6 +94,8 @@ class Daemon:
         self.track_end_s = math.inf
         self.stop_reason: str | None = None
         self.exit_stop_planned = False
+        self.status_k = -1
+        self.status_cache: dict[str, Any] = {}
         self.disabled_after = True
         m, q = config.move, config.supervisor
         self.quickstop_limits = Limits(m.vmax, max(m.amax, q.quickstop_amax),
@@ -391,6 +393,8 @@ class Daemon:
     def dispatch(self, client: Client, request: Request) -> Any:
         params = protocol.validate(request.method, request.params)
         handler = getattr(self, "_rpc_" + request.method)
+        if request.method != "status":
+            self.status_k = -1  # a command may change what status says: build it afresh
         if request.method == "wait":
             return handler(client, request, params)
         if request.method in ("subscribe", "unsubscribe"):
@@ -606,6 +610,15 @@ class Daemon:
     # -- reports --------------------------------------------------------------------------
 
     def _status(self) -> dict[str, Any]:
+        """The status, built at most once per cycle: many clients polling in the same
+        service window share it (nothing in it changes between two cycles)."""
+        k = self.runner.k
+        if self.status_k != k:
+            self.status_cache = self._build_status()
+            self.status_k = k
+        return self.status_cache
+
+    def _build_status(self) -> dict[str, Any]:
         loop = self.loop
         if self.t_s - self.stats_cache_t > 0.5:  # percentiles cost ~1 ms: not every call
             self.stats_cache = self.stats.summary()
