@@ -230,7 +230,7 @@ def test_track_a_sine_then_stop_it_and_refuse_bad_references(
         status = rpc.call("status")["result"]
         assert status["motion"] == "hold" and status["stop_reason"] == "stop requested"
         # settled means the encoders within 3 µm; the cart itself, behind the gear's
-        # compliance that the encoders cannot see, came within 4.4 µm in one run of ten
+        # compliance that the encoders cannot see, was 4.4 µm off in one of our runs
         assert abs(status["position"] - stop["position"]) <= TOLERANCE_M
         assert abs(status["true_position"] - stop["position"]) <= 2 * TOLERANCE_M
     finally:
