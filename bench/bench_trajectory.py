@@ -158,8 +158,9 @@ def bench_plans(moves: Sequence[Move], repeat: int) -> list[Row]:
         row(f"plan {p}, random moves", time_each(plan_calls(moves, p), repeat)) for p in PROFILES
     ]
     touching = touching_moves(moves)
-    rows.append(row("plan optimal, v-touching moves", time_each(plan_calls(touching, "optimal"),
-                                                                 repeat)))
+    rows.append(
+        row("plan optimal, v-touching moves", time_each(plan_calls(touching, "optimal"), repeat))
+    )
     for p in PROFILES:
         call = plan_calls([Move(FIG3_X0, FIG3_X1, FIG3_LIMITS)], p)[0]
         rows.append(row(f"plan {p}, Figure 3 move", time_repeated(call, FIG3_CALLS)))

@@ -31,10 +31,15 @@ def main() -> int:
         bound = lp_min_time(length, lim.as_tuple(), t_hi=seed * 1.02, n=args.n).duration
         ratios.append(ours / bound)
         kind = "fig3" if k == 0 else ("touch" if (length, limits) in TOUCHING else "random")
-        print(f"| {kind} | {length:.4g} | {seed:.5f} | {ours:.5f} | {bound:.5f} | "
-              f"{ours / bound:.5f} | {seed / ours:.4f} |", flush=True)
-    print(f"\n{len(ratios)} cases: optimal/LP median {statistics.median(ratios):.5f}, "
-          f"max {max(ratios):.5f}, min {min(ratios):.5f}")
+        print(
+            f"| {kind} | {length:.4g} | {seed:.5f} | {ours:.5f} | {bound:.5f} | "
+            f"{ours / bound:.5f} | {seed / ours:.4f} |",
+            flush=True,
+        )
+    print(
+        f"\n{len(ratios)} cases: optimal/LP median {statistics.median(ratios):.5f}, "
+        f"max {max(ratios):.5f}, min {min(ratios):.5f}"
+    )
     return 0
 
 

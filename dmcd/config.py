@@ -22,8 +22,16 @@ from dmcd.errors import ConfigError
 
 T = TypeVar("T")
 
-_BOOL_WORDS = {"true": True, "yes": True, "on": True, "1": True,
-               "false": False, "no": False, "off": False, "0": False}
+_BOOL_WORDS = {
+    "true": True,
+    "yes": True,
+    "on": True,
+    "1": True,
+    "false": False,
+    "no": False,
+    "off": False,
+    "0": False,
+}
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):
@@ -40,8 +48,11 @@ class _UniqueKeyLoader(yaml.SafeLoader):
                 continue  # the base class reports unhashable keys
             if key in seen:
                 raise yaml.constructor.ConstructorError(
-                    None, None, f"duplicate key {key!r} (first at line {seen[key].line + 1})",
-                    key_node.start_mark)
+                    None,
+                    None,
+                    f"duplicate key {key!r} (first at line {seen[key].line + 1})",
+                    key_node.start_mark,
+                )
             seen[key] = key_node.start_mark
         return super().construct_mapping(node, deep=deep)
 
@@ -112,14 +123,15 @@ def _construct(cls: type[Any], source: str, path: str, build: Any, *args: Any, *
     except (ConfigError, ValueError, TypeError) as exc:
         msg = str(exc) or type(exc).__name__
         for name in sorted((f.name for f in dataclasses.fields(cls)), key=len, reverse=True):
-            rest = msg[len(name):len(name) + 1]
+            rest = msg[len(name) : len(name) + 1]
             if msg.startswith(name) and not (rest.isalnum() or rest == "_"):
                 raise ConfigError(": ".join(p for p in (source, _join(path, msg)) if p)) from exc
         raise _fail(source, path, msg) from exc
 
 
-def from_mapping(cls: type[T], data: Mapping[str, Any] | None, *, source: str = "<config>",
-                 path: str = "") -> T:
+def from_mapping(
+    cls: type[T], data: Mapping[str, Any] | None, *, source: str = "<config>", path: str = ""
+) -> T:
     """Build ``cls`` from plain data (parsed YAML); missing keys take the dataclass default.
 
     ``path`` is the dotted location of this section, used in messages only.
@@ -159,8 +171,12 @@ def _coerce(tp: Any, value: Any, *, source: str, path: str, raw: str | None = No
         return _coerce_tuple(get_args(tp), value, source=source, path=path, raw=raw)
     if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if value is not None and not isinstance(value, Mapping):
-            raise _fail(source, path, f"expected a section (a mapping of {', '.join(_keys(tp))}),"
-                                      f" got {_show(value, raw)}")
+            raise _fail(
+                source,
+                path,
+                f"expected a section (a mapping of {', '.join(_keys(tp))}),"
+                f" got {_show(value, raw)}",
+            )
         return from_mapping(tp, value, source=source, path=path)  # None: all defaults
     if tp is bool:
         if raw is not None and raw.strip().lower() in _BOOL_WORDS:
@@ -203,8 +219,9 @@ def _coerce_float(value: Any, *, source: str, path: str, raw: str | None) -> flo
     return number
 
 
-def _coerce_literal(choices: tuple[Any, ...], value: Any, *, source: str, path: str,
-                    raw: str | None) -> Any:
+def _coerce_literal(
+    choices: tuple[Any, ...], value: Any, *, source: str, path: str, raw: str | None
+) -> Any:
     for choice in choices:  # type-exact: True is not the choice 1
         if type(choice) is type(value) and choice == value:
             return choice
@@ -215,8 +232,9 @@ def _coerce_literal(choices: tuple[Any, ...], value: Any, *, source: str, path: 
     raise _fail(source, path, reason + (f"; did you mean {close[0]!r}?" if close else ""))
 
 
-def _coerce_union(arms: tuple[Any, ...], value: Any, *, source: str, path: str,
-                  raw: str | None) -> Any:
+def _coerce_union(
+    arms: tuple[Any, ...], value: Any, *, source: str, path: str, raw: str | None
+) -> Any:
     real = [a for a in arms if a is not type(None)]
     if len(real) < len(arms):
         if value is None:
@@ -234,8 +252,9 @@ def _coerce_union(arms: tuple[Any, ...], value: Any, *, source: str, path: str,
     raise _fail(source, path, f"expected {names}, got {_show(value, raw)}")
 
 
-def _coerce_tuple(args: tuple[Any, ...], value: Any, *, source: str, path: str,
-                  raw: str | None) -> tuple[Any, ...]:
+def _coerce_tuple(
+    args: tuple[Any, ...], value: Any, *, source: str, path: str, raw: str | None
+) -> tuple[Any, ...]:
     items: list[tuple[Any, str | None]]
     if isinstance(value, (list, tuple)):
         items = [(item, None) for item in value]
@@ -247,8 +266,10 @@ def _coerce_tuple(args: tuple[Any, ...], value: Any, *, source: str, path: str,
     if not variadic and len(items) != len(args):
         raise _fail(source, path, f"expected a list of {len(args)} items, got {len(items)}")
     types_ = [args[0]] * len(items) if variadic else list(args)
-    return tuple(_coerce(tp, item, source=source, path=f"{path}[{i}]", raw=text)
-                 for i, (tp, (item, text)) in enumerate(zip(types_, items, strict=True)))
+    return tuple(
+        _coerce(tp, item, source=source, path=f"{path}[{i}]", raw=text)
+        for i, (tp, (item, text)) in enumerate(zip(types_, items, strict=True))
+    )
 
 
 def to_mapping(obj: Any) -> dict[str, Any]:
@@ -275,8 +296,11 @@ def load_yaml_text(cls: type[T], text: str, *, source: str) -> T:
     except yaml.MarkedYAMLError as exc:
         mark, start = exc.problem_mark or exc.context_mark, exc.context_mark
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        context = exc.context and (f"{exc.context} at line {start.line + 1}, column "
-                                   f"{start.column + 1}" if start else exc.context)
+        context = exc.context and (
+            f"{exc.context} at line {start.line + 1}, column {start.column + 1}"
+            if start
+            else exc.context
+        )
         reason = "; ".join(str(p) for p in (context, exc.problem) if p) or str(exc)
         raise _fail(source, where, f"invalid YAML: {reason}") from exc
     except yaml.YAMLError as exc:
@@ -345,8 +369,12 @@ def apply_overrides(obj: T, overrides: Sequence[str], *, source: str = "--set") 
 
 
 def _rebuild(obj: Any, edits: _Edits, source: str, path: str) -> Any:
-    changes = {name: _rebuild(getattr(obj, name), edit, source, _join(path, name))
-               if isinstance(edit, _Edits) else edit for name, edit in edits.items()}
+    changes = {
+        name: _rebuild(getattr(obj, name), edit, source, _join(path, name))
+        if isinstance(edit, _Edits)
+        else edit
+        for name, edit in edits.items()
+    }
     return _construct(type(obj), source, path, dataclasses.replace, obj, **changes)
 
 

@@ -33,8 +33,9 @@ def _matrices(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return x, v, a, j
 
 
-def max_distance(duration: float, length: float, limits: tuple[float, float, float, float],
-                 n: int) -> float:
+def max_distance(
+    duration: float, length: float, limits: tuple[float, float, float, float], n: int
+) -> float:
     """Largest distance (in units of ``length``) a rest-to-rest move of ``duration`` can cover."""
     vmax, amax, jmax, smax = limits
     x, v, a, j = _matrices(n)
@@ -43,12 +44,14 @@ def max_distance(duration: float, length: float, limits: tuple[float, float, flo
     jb, sb = jmax * t**3 / length, smax * t**4 / length
     inner = slice(0, n - 1)
     a_ub = np.vstack([v[inner], -v[inner], a[inner], -a[inner], j[inner], -j[inner]])
-    b_ub = np.concatenate([np.full(n - 1, vb)] * 2 + [np.full(n - 1, ab)] * 2
-                          + [np.full(n - 1, jb)] * 2)
+    b_ub = np.concatenate(
+        [np.full(n - 1, vb)] * 2 + [np.full(n - 1, ab)] * 2 + [np.full(n - 1, jb)] * 2
+    )
     a_eq = np.vstack([v[-1], a[-1], j[-1]])
     b_eq = np.zeros(3)
-    res = linprog(-x[-1], A_ub=a_ub, b_ub=b_ub, A_eq=a_eq, b_eq=b_eq,
-                  bounds=[(-sb, sb)] * n, method="highs")
+    res = linprog(
+        -x[-1], A_ub=a_ub, b_ub=b_ub, A_eq=a_eq, b_eq=b_eq, bounds=[(-sb, sb)] * n, method="highs"
+    )
     if res.status != 0:
         raise RuntimeError(f"LP failed at T={duration}: {res.message}")
     return float(-res.fun)
@@ -60,8 +63,13 @@ class LpBound:
     evaluations: int
 
 
-def lp_min_time(length: float, limits: tuple[float, float, float, float], t_hi: float,
-                n: int = 400, rel_tol: float = 2e-5) -> LpBound:
+def lp_min_time(
+    length: float,
+    limits: tuple[float, float, float, float],
+    t_hi: float,
+    n: int = 400,
+    rel_tol: float = 2e-5,
+) -> LpBound:
     """Smallest T (s) at which the LP reaches ``length`` (m); ``t_hi`` must be feasible-ish."""
     evals = 0
     hi = t_hi

@@ -170,14 +170,20 @@ def test_required_fields() -> None:
 
 
 def test_unknown_key_lists_known_keys_and_suggests() -> None:
-    with raises("cfg.yaml: split.eps_bq: unknown key; known keys here: eps_bw, eps_th, order;"
-                " did you mean eps_bw?"):
+    with raises(
+        "cfg.yaml: split.eps_bq: unknown key; known keys here: eps_bw, eps_th, order;"
+        " did you mean eps_bw?"
+    ):
         load("period_s: 1\nsplit: {eps_bq: 1}\n")
-    with raises("cfg.yaml: zzz: unknown key; known keys here: period_s, mode, cycles,"
-                " controller, split, observer"):
+    with raises(
+        "cfg.yaml: zzz: unknown key; known keys here: period_s, mode, cycles,"
+        " controller, split, observer"
+    ):
         load("period_s: 1\nzzz: 1\n")
-    with raises("cfg.yaml: derived: unknown key; known keys here: period_s, mode, cycles,"
-                " controller, split, observer"):
+    with raises(
+        "cfg.yaml: derived: unknown key; known keys here: period_s, mode, cycles,"
+        " controller, split, observer"
+    ):
         load("period_s: 1\nderived: 1\n")  # init=False fields are not configurable
     with pytest.raises(ConfigError, match=r"^cfg\.yaml: controller\.gains\.1: unknown key"):
         load("period_s: 1\ncontroller: {gains: {1: 2}}\n")
@@ -189,8 +195,9 @@ def test_from_mapping_path_prefixes_messages() -> None:
 
 
 def test_section_must_be_a_mapping() -> None:
-    with raises("cfg.yaml: split: expected a section (a mapping of eps_bw, eps_th, order),"
-                " got 3 (int)"):
+    with raises(
+        "cfg.yaml: split: expected a section (a mapping of eps_bw, eps_th, order), got 3 (int)"
+    ):
         load("period_s: 1\nsplit: 3\n")
     with raises("cfg.yaml: top level: expected a mapping of keys, got [1, 2] (list)"):
         load("[1, 2]\n")
@@ -206,24 +213,35 @@ def test_float_message_names_source_path_value_and_type() -> None:
         load("period_s: 1\ncontroller: {gains: {kp: abc}}\n")
 
 
-@pytest.mark.parametrize(("text", "value"), [
-    ("1e3", 1000.0),      # PyYAML 1.1 reads this as a *string*: accepted anyway
-    ("1.0e3", 1000.0),
-    ("'2.5'", 2.5),
-    ("-1E-3", -0.001),
-    ("7", 7.0),
-    ("0x10", 16.0),
-])
+@pytest.mark.parametrize(
+    ("text", "value"),
+    [
+        ("1e3", 1000.0),  # PyYAML 1.1 reads this as a *string*: accepted anyway
+        ("1.0e3", 1000.0),
+        ("'2.5'", 2.5),
+        ("-1E-3", -0.001),
+        ("7", 7.0),
+        ("0x10", 16.0),
+    ],
+)
 def test_float_accepts_numbers_and_numeric_strings(text: str, value: float) -> None:
     got = load(f"period_s: {text}\n").period_s
     assert got == value and type(got) is float
 
 
-@pytest.mark.parametrize(("text", "shown"), [
-    (".nan", "nan (float)"), (".NaN", "nan (float)"), ("nan", "'nan' (str)"),
-    (".inf", "inf (float)"), ("-.inf", "-inf (float)"), ("inf", "'inf' (str)"),
-    ("'-Infinity'", "'-Infinity' (str)"), ("1e999", "'1e999' (str)"),
-])
+@pytest.mark.parametrize(
+    ("text", "shown"),
+    [
+        (".nan", "nan (float)"),
+        (".NaN", "nan (float)"),
+        ("nan", "'nan' (str)"),
+        (".inf", "inf (float)"),
+        ("-.inf", "-inf (float)"),
+        ("inf", "'inf' (str)"),
+        ("'-Infinity'", "'-Infinity' (str)"),
+        ("1e999", "'1e999' (str)"),
+    ],
+)
 def test_float_rejects_nan_and_inf(text: str, shown: str) -> None:
     with raises(f"cfg.yaml: period_s: expected a finite number, got {shown}"):
         load(f"period_s: {text}\n")
@@ -240,10 +258,16 @@ def test_float_rejects_huge_int_bool_and_containers() -> None:
         load("period_s:\n")
 
 
-@pytest.mark.parametrize(("text", "shown"), [
-    ("true", "True (bool)"), ("5.0", "5.0 (float)"), ("2.5", "2.5 (float)"),
-    ("'3'", "'3' (str)"), ("1e3", "'1e3' (str)"),
-])
+@pytest.mark.parametrize(
+    ("text", "shown"),
+    [
+        ("true", "True (bool)"),
+        ("5.0", "5.0 (float)"),
+        ("2.5", "2.5 (float)"),
+        ("'3'", "'3' (str)"),
+        ("1e3", "'1e3' (str)"),
+    ],
+)
 def test_int_is_strict(text: str, shown: str) -> None:
     with raises(f"cfg.yaml: cycles: expected an integer, got {shown}"):
         load(f"period_s: 1\ncycles: {text}\n")
@@ -254,16 +278,30 @@ def test_int_accepts_yaml_integers() -> None:
     assert load("period_s: 1\ncycles: -3\n").cycles == -3
 
 
-@pytest.mark.parametrize(("text", "value"), [
-    ("true", True), ("False", False), ("yes", True), ("NO", False), ("on", True), ("off", False),
-])
+@pytest.mark.parametrize(
+    ("text", "value"),
+    [
+        ("true", True),
+        ("False", False),
+        ("yes", True),
+        ("NO", False),
+        ("on", True),
+        ("off", False),
+    ],
+)
 def test_bool_accepts_yaml_bools(text: str, value: bool) -> None:
     assert load(f"period_s: 1\ncontroller: {{enabled: {text}}}\n").controller.enabled is value
 
 
-@pytest.mark.parametrize(("text", "shown"), [
-    ("1", "1 (int)"), ("0", "0 (int)"), ("'true'", "'true' (str)"), ("1.0", "1.0 (float)"),
-])
+@pytest.mark.parametrize(
+    ("text", "shown"),
+    [
+        ("1", "1 (int)"),
+        ("0", "0 (int)"),
+        ("'true'", "'true' (str)"),
+        ("1.0", "1.0 (float)"),
+    ],
+)
 def test_bool_rejects_non_bools_in_files(text: str, shown: str) -> None:
     with raises(f"cfg.yaml: controller.enabled: expected true or false, got {shown}"):
         load(f"period_s: 1\ncontroller: {{enabled: {text}}}\n")
@@ -275,8 +313,10 @@ def test_str_is_strict_in_files() -> None:
 
 
 def test_literal_lists_choices_and_suggests() -> None:
-    with raises("cfg.yaml: controller.kind: expected one of 'pid', 'cascade', got 'cascde'"
-                " (str); did you mean 'cascade'?"):
+    with raises(
+        "cfg.yaml: controller.kind: expected one of 'pid', 'cascade', got 'cascde'"
+        " (str); did you mean 'cascade'?"
+    ):
         load("period_s: 1\ncontroller: {kind: cascde}\n")
     with raises("cfg.yaml: mode: expected one of 'sim', 'real', got 1 (int)"):
         load("period_s: 1\nmode: 1\n")
@@ -342,17 +382,19 @@ def test_post_init_error_keeps_cause() -> None:
 def test_malformed_yaml_names_line_and_column() -> None:
     with raises("cfg.yaml: line 3, column 9: invalid YAML: mapping values are not allowed here"):
         load("period_s: 1\nsplit:\n  eps: a: b\n")
-    with raises("cfg.yaml: line 2, column 2: invalid YAML: while parsing a flow sequence at"
-                " line 1, column 4; expected ',' or ']', but got ':'"):
+    with raises(
+        "cfg.yaml: line 2, column 2: invalid YAML: while parsing a flow sequence at"
+        " line 1, column 4; expected ',' or ']', but got ':'"
+    ):
         load("x: [1, 2\ny: 3\n")
 
 
 def test_duplicate_keys_are_refused() -> None:
-    with raises("cfg.yaml: line 3, column 1: invalid YAML: duplicate key 'period_s'"
-                " (first at line 1)"):
+    with raises(
+        "cfg.yaml: line 3, column 1: invalid YAML: duplicate key 'period_s' (first at line 1)"
+    ):
         load("period_s: 1\nmode: sim\nperiod_s: 2\n")
-    with raises("cfg.yaml: line 4, column 3: invalid YAML: duplicate key 'kp'"
-                " (first at line 3)"):
+    with raises("cfg.yaml: line 4, column 3: invalid YAML: duplicate key 'kp' (first at line 3)"):
         load("period_s: 1\ncontroller:\n  gains: {kp: 1,\n  kp: 2}\n")
 
 
@@ -472,78 +514,122 @@ def test_overrides_are_validated_together() -> None:
     assert apply_overrides(BASE, ["cycles=1", "cycles=2"]).cycles == 2  # last one wins
 
 
-@pytest.mark.parametrize(("item", "path", "value"), [
-    ("period_s=0", "period_s", 0.0),
-    ("period_s= 1e-3 ", "period_s", 0.001),
-    ("controller.schedule=[0, 1]", "controller.schedule", (0.0, 1.0)),
-    ("controller.schedule=1,2,3", "controller.schedule", (1.0, 2.0, 3.0)),
-    ("controller.schedule=1e3, 2", "controller.schedule", (1000.0, 2.0)),
-    ("controller.schedule=4", "controller.schedule", (4.0,)),
-    ("controller.schedule=[]", "controller.schedule", ()),
-    ("controller.window=-1,1", "controller.window", (-1.0, 1.0)),
-    ("controller.taps=1,2", "controller.taps", (1, 2)),
-    ("controller.flags=1,off,YES", "controller.flags", (True, False, True)),
-    ("controller.kind=cascade", "controller.kind", "cascade"),
-    ("controller.hold=on", "controller.hold", "on"),
-    ("controller.hold=off", "controller.hold", "off"),
-    ("controller.limit_nm=null", "controller.limit_nm", None),
-    ("controller.limit_nm=None", "controller.limit_nm", None),
-    ("controller.limit_nm=~", "controller.limit_nm", None),
-    ("controller.limit_nm=2.5", "controller.limit_nm", 2.5),
-    ("controller.label=none", "controller.label", "none"),  # str | None: 'none' is text
-    ("controller.label=null", "controller.label", None),
-    ("controller.name=123", "controller.name", "123"),
-    ("controller.name=yes", "controller.name", "yes"),
-    ("controller.name='quoted text'", "controller.name", "quoted text"),
-    ("controller.name=a=b", "controller.name", "a=b"),
-    ("observer={gain: 3}", "observer", Observer(3.0)),
-    ("mode=real", "mode", "real"),
-] + [(f"controller.enabled={w}", "controller.enabled", v) for w, v in [
-    ("true", True), ("FALSE", False), ("Yes", True), ("no", False), ("On", True),
-    ("OFF", False), ("1", True), ("0", False)]])
+@pytest.mark.parametrize(
+    ("item", "path", "value"),
+    [
+        ("period_s=0", "period_s", 0.0),
+        ("period_s= 1e-3 ", "period_s", 0.001),
+        ("controller.schedule=[0, 1]", "controller.schedule", (0.0, 1.0)),
+        ("controller.schedule=1,2,3", "controller.schedule", (1.0, 2.0, 3.0)),
+        ("controller.schedule=1e3, 2", "controller.schedule", (1000.0, 2.0)),
+        ("controller.schedule=4", "controller.schedule", (4.0,)),
+        ("controller.schedule=[]", "controller.schedule", ()),
+        ("controller.window=-1,1", "controller.window", (-1.0, 1.0)),
+        ("controller.taps=1,2", "controller.taps", (1, 2)),
+        ("controller.flags=1,off,YES", "controller.flags", (True, False, True)),
+        ("controller.kind=cascade", "controller.kind", "cascade"),
+        ("controller.hold=on", "controller.hold", "on"),
+        ("controller.hold=off", "controller.hold", "off"),
+        ("controller.limit_nm=null", "controller.limit_nm", None),
+        ("controller.limit_nm=None", "controller.limit_nm", None),
+        ("controller.limit_nm=~", "controller.limit_nm", None),
+        ("controller.limit_nm=2.5", "controller.limit_nm", 2.5),
+        ("controller.label=none", "controller.label", "none"),  # str | None: 'none' is text
+        ("controller.label=null", "controller.label", None),
+        ("controller.name=123", "controller.name", "123"),
+        ("controller.name=yes", "controller.name", "yes"),
+        ("controller.name='quoted text'", "controller.name", "quoted text"),
+        ("controller.name=a=b", "controller.name", "a=b"),
+        ("observer={gain: 3}", "observer", Observer(3.0)),
+        ("mode=real", "mode", "real"),
+    ]
+    + [
+        (f"controller.enabled={w}", "controller.enabled", v)
+        for w, v in [
+            ("true", True),
+            ("FALSE", False),
+            ("Yes", True),
+            ("no", False),
+            ("On", True),
+            ("OFF", False),
+            ("1", True),
+            ("0", False),
+        ]
+    ],
+)
 def test_override_values(item: str, path: str, value: object) -> None:
     got = get_path(apply_overrides(BASE, [item]), path)
     assert got == value and type(got) is type(value)
 
 
-@pytest.mark.parametrize(("item", "message"), [
-    ("split", "--set: 'split': expected dotted.path=value, e.g. section.key=1.5"),
-    ("=3", "--set: '=3': expected dotted.path=value, e.g. section.key=1.5"),
-    ("splt.eps_bw=1", "--set: splt: unknown key; known keys here: period_s, mode, cycles,"
-                      " controller, split, observer; did you mean split?"),
-    ("split.eps_bq=1", "--set: split.eps_bq: unknown key; known keys here: eps_bw, eps_th,"
-                       " order; did you mean eps_bw?"),
-    ("controller.gainz.kp=1", "--set: controller.gainz: unknown key; known keys here: kind,"
-                              " hold, gains, schedule, window, taps, flags, limit_nm, label,"
-                              " enabled, name; did you mean gains?"),
-    ("split=1", "--set: split is a section; set one of its keys: split.eps_bw, split.eps_th,"
-                " split.order"),
-    ("controller.gains=1", "--set: controller.gains is a section; set one of its keys:"
-                           " controller.gains.kp, controller.gains.ki"),
-    ("cycles.x=1", "--set: cycles.x: cycles is not a section, it has no key 'x'"),
-    ("observer.gain=3", "--set: observer.gain: observer is not a section, it has no key 'gain'"),
-    ("controller.gains.kp=abc", "--set: controller.gains.kp: expected a number, got 'abc'"),
-    ("controller.gains.kp=", "--set: controller.gains.kp: expected a number, got ''"),
-    ("controller.gains.kp=[1, 2", "--set: controller.gains.kp: expected a number, got '[1, 2'"),
-    ("controller.gains.kp=nan", "--set: controller.gains.kp: expected a finite number,"
-                                " got 'nan'"),
-    ("controller.gains.kp=-.inf", "--set: controller.gains.kp: expected a finite number,"
-                                  " got '-.inf'"),
-    ("controller.gains.kp=true", "--set: controller.gains.kp: expected a number, got 'true'"),
-    ("cycles=2.0", "--set: cycles: expected an integer, got '2.0'"),
-    ("cycles=yes", "--set: cycles: expected an integer, got 'yes'"),
-    ("controller.enabled=2", "--set: controller.enabled: expected true or false, got '2'"),
-    ("controller.kind=pidd", "--set: controller.kind: expected one of 'pid', 'cascade',"
-                             " got 'pidd'; did you mean 'pid'?"),
-    ("controller.window=1,2,3", "--set: controller.window: expected a list of 2 items, got 3"),
-    ("controller.schedule=1,x", "--set: controller.schedule[1]: expected a number, got 'x'"),
-    ("controller.schedule=[1, x]", "--set: controller.schedule[1]: expected a number,"
-                                   " got 'x' (str)"),
-    ("split.eps_bw=-1", "--set: split.eps_bw must be ≥ 0 N·m, got -1.0"),
-    ("split.order=9", "--set: split: orders above 8 overflow the filter, got 9"),
-    ("controller.window=1,0", "--set: controller.window must be increasing, got (1.0, 0.0)"),
-    ("controller.kind=cascade", None),  # valid alone (schedule defaults non-empty)
-])
+@pytest.mark.parametrize(
+    ("item", "message"),
+    [
+        ("split", "--set: 'split': expected dotted.path=value, e.g. section.key=1.5"),
+        ("=3", "--set: '=3': expected dotted.path=value, e.g. section.key=1.5"),
+        (
+            "splt.eps_bw=1",
+            "--set: splt: unknown key; known keys here: period_s, mode, cycles,"
+            " controller, split, observer; did you mean split?",
+        ),
+        (
+            "split.eps_bq=1",
+            "--set: split.eps_bq: unknown key; known keys here: eps_bw, eps_th,"
+            " order; did you mean eps_bw?",
+        ),
+        (
+            "controller.gainz.kp=1",
+            "--set: controller.gainz: unknown key; known keys here: kind,"
+            " hold, gains, schedule, window, taps, flags, limit_nm, label,"
+            " enabled, name; did you mean gains?",
+        ),
+        (
+            "split=1",
+            "--set: split is a section; set one of its keys: split.eps_bw, split.eps_th,"
+            " split.order",
+        ),
+        (
+            "controller.gains=1",
+            "--set: controller.gains is a section; set one of its keys:"
+            " controller.gains.kp, controller.gains.ki",
+        ),
+        ("cycles.x=1", "--set: cycles.x: cycles is not a section, it has no key 'x'"),
+        (
+            "observer.gain=3",
+            "--set: observer.gain: observer is not a section, it has no key 'gain'",
+        ),
+        ("controller.gains.kp=abc", "--set: controller.gains.kp: expected a number, got 'abc'"),
+        ("controller.gains.kp=", "--set: controller.gains.kp: expected a number, got ''"),
+        ("controller.gains.kp=[1, 2", "--set: controller.gains.kp: expected a number, got '[1, 2'"),
+        (
+            "controller.gains.kp=nan",
+            "--set: controller.gains.kp: expected a finite number, got 'nan'",
+        ),
+        (
+            "controller.gains.kp=-.inf",
+            "--set: controller.gains.kp: expected a finite number, got '-.inf'",
+        ),
+        ("controller.gains.kp=true", "--set: controller.gains.kp: expected a number, got 'true'"),
+        ("cycles=2.0", "--set: cycles: expected an integer, got '2.0'"),
+        ("cycles=yes", "--set: cycles: expected an integer, got 'yes'"),
+        ("controller.enabled=2", "--set: controller.enabled: expected true or false, got '2'"),
+        (
+            "controller.kind=pidd",
+            "--set: controller.kind: expected one of 'pid', 'cascade',"
+            " got 'pidd'; did you mean 'pid'?",
+        ),
+        ("controller.window=1,2,3", "--set: controller.window: expected a list of 2 items, got 3"),
+        ("controller.schedule=1,x", "--set: controller.schedule[1]: expected a number, got 'x'"),
+        (
+            "controller.schedule=[1, x]",
+            "--set: controller.schedule[1]: expected a number, got 'x' (str)",
+        ),
+        ("split.eps_bw=-1", "--set: split.eps_bw must be ≥ 0 N·m, got -1.0"),
+        ("split.order=9", "--set: split: orders above 8 overflow the filter, got 9"),
+        ("controller.window=1,0", "--set: controller.window must be increasing, got (1.0, 0.0)"),
+        ("controller.kind=cascade", None),  # valid alone (schedule defaults non-empty)
+    ],
+)
 def test_override_errors(item: str, message: str | None) -> None:
     if message is None:
         apply_overrides(BASE, [item])
@@ -580,8 +666,9 @@ def test_get_path() -> None:
     assert get_path(BASE, "split") is BASE.split
     assert get_path(BASE, "") is BASE
     assert get_path(BASE, "derived") == 0.0  # readable even though not configurable
-    with raises("split.eps_bq: unknown key; known keys here: eps_bw, eps_th, order;"
-                " did you mean eps_bw?"):
+    with raises(
+        "split.eps_bq: unknown key; known keys here: eps_bw, eps_th, order; did you mean eps_bw?"
+    ):
         get_path(BASE, "split.eps_bq")
     with raises("cycles.x: cycles is not a section"):
         get_path(BASE, "cycles.x")
@@ -589,11 +676,24 @@ def test_get_path() -> None:
 
 def test_known_paths() -> None:
     assert known_paths(Root) == [
-        "period_s", "mode", "cycles",
-        "controller.kind", "controller.hold", "controller.gains.kp", "controller.gains.ki",
-        "controller.schedule", "controller.window", "controller.taps", "controller.flags",
-        "controller.limit_nm", "controller.label", "controller.enabled", "controller.name",
-        "split.eps_bw", "split.eps_th", "split.order",
+        "period_s",
+        "mode",
+        "cycles",
+        "controller.kind",
+        "controller.hold",
+        "controller.gains.kp",
+        "controller.gains.ki",
+        "controller.schedule",
+        "controller.window",
+        "controller.taps",
+        "controller.flags",
+        "controller.limit_nm",
+        "controller.label",
+        "controller.enabled",
+        "controller.name",
+        "split.eps_bw",
+        "split.eps_th",
+        "split.order",
         "observer.gain",
     ]
     for path in known_paths(Root):

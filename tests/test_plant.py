@@ -261,8 +261,15 @@ def test_contact_forces_push_and_never_pull() -> None:
     viscous=st.sampled_from([0.0, 20.0]),
 )
 def test_energy_never_increases_without_torque(
-    v: float, w_a: float, w_b: float, gap_a: float, gap_b: float, substeps: int,
-    damping: float, coulomb: float, viscous: float,
+    v: float,
+    w_a: float,
+    w_b: float,
+    gap_a: float,
+    gap_b: float,
+    substeps: int,
+    damping: float,
+    coulomb: float,
+    viscous: float,
 ) -> None:
     params = CartParams(
         substeps=substeps, contact_damping_ns_per_m=damping, coulomb_n=coulomb,

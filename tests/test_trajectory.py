@@ -19,19 +19,29 @@ log_distance = st.floats(min_value=-6.0, max_value=1.0).map(lambda e: 10.0**e)
 log_ratio = st.floats(min_value=-3.0, max_value=3.0).map(lambda e: 10.0**e)  # six decades
 
 
-@settings(max_examples=400, derandomize=True, deadline=None,
-          suppress_health_check=[HealthCheck.too_slow])
+@settings(
+    max_examples=400, derandomize=True, deadline=None, suppress_health_check=[HealthCheck.too_slow]
+)
 @given(
     x0=st.floats(min_value=-5.0, max_value=5.0),
     distance=log_distance,
     negative=st.booleans(),
-    v=log_ratio, a=log_ratio, j=log_ratio, s=log_ratio,
+    v=log_ratio,
+    a=log_ratio,
+    j=log_ratio,
+    s=log_ratio,
     profile=st.sampled_from(PROFILES),
 )
 @example(x0=0.05, distance=0.05, negative=False, v=0.04, a=0.02, j=0.03, s=0.1, profile="optimal")
 @example(x0=0.0, distance=1e-6, negative=True, v=1e3, a=1e-3, j=1e3, s=1e-3, profile="optimal")
 def test_every_move_is_exact_bounded_and_continuous(
-    x0: float, distance: float, negative: bool, v: float, a: float, j: float, s: float,
+    x0: float,
+    distance: float,
+    negative: bool,
+    v: float,
+    a: float,
+    j: float,
+    s: float,
     profile: str,
 ) -> None:
     x1 = x0 - distance if negative else x0 + distance
@@ -155,8 +165,14 @@ def _touching_range(lim: Limits) -> tuple[float, float]:
 
 
 @settings(max_examples=300, derandomize=True, deadline=None)
-@given(v=log_ratio, a=log_ratio, j=log_ratio, s=log_ratio,
-       w=st.floats(min_value=0.0, max_value=1.0), negative=st.booleans())
+@given(
+    v=log_ratio,
+    a=log_ratio,
+    j=log_ratio,
+    s=log_ratio,
+    w=st.floats(min_value=0.0, max_value=1.0),
+    negative=st.booleans(),
+)
 def test_velocity_touching_moves(
     v: float, a: float, j: float, s: float, w: float, negative: bool
 ) -> None:
@@ -177,9 +193,15 @@ huge_range = st.floats(min_value=-300.0, max_value=300.0).map(lambda e: 10.0**e)
 
 
 @settings(max_examples=300, derandomize=True, deadline=None)
-@given(x0=st.floats(min_value=-1e300, max_value=1e300),
-       distance=huge_range, v=huge_range, a=huge_range, j=huge_range, s=huge_range,
-       profile=st.sampled_from(PROFILES))
+@given(
+    x0=st.floats(min_value=-1e300, max_value=1e300),
+    distance=huge_range,
+    v=huge_range,
+    a=huge_range,
+    j=huge_range,
+    s=huge_range,
+    profile=st.sampled_from(PROFILES),
+)
 def test_any_finite_input_plans_exactly_or_raises_planning_error(
     x0: float, distance: float, v: float, a: float, j: float, s: float, profile: str
 ) -> None:

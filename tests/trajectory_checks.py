@@ -58,8 +58,10 @@ def check_trajectory(traj: Trajectory, x0: float, x1: float, lim: Limits) -> Non
             assert abs(end[k] - start[k]) <= REL * bounds[k - 1]
     for seg in traj.segments:
         assert seg.duration > 0.0
-        assert all(math.isfinite(f) for f in (seg.t0, seg.duration, seg.snap, seg.x0,
-                                               seg.v0, seg.a0, seg.j0))
+        assert all(
+            math.isfinite(f)
+            for f in (seg.t0, seg.duration, seg.snap, seg.x0, seg.v0, seg.a0, seg.j0)
+        )
     peaks = segment_extremes(traj)
     for name, peak, bound in zip(("v", "a", "j", "s"), peaks, bounds, strict=True):
         assert peak <= bound * (1.0 + REL), f"|{name}| peak {peak!r} > bound {bound!r}"

@@ -134,7 +134,7 @@ class Cart:
             gp = gb + h * (wb - v)
             sb = 1 if gp > dl else (-1 if gp < -dl else 0)
             # Coulomb + Stribeck magnitude at the old velocity, times h/M.
-            hf = hm * (fc + dfs * math.exp(-(v * inv_vs) ** 2) if v != 0.0 else fc + dfs)
+            hf = hm * (fc + dfs * math.exp(-((v * inv_vs) ** 2)) if v != 0.0 else fc + dfs)
             for _it in range(MAX_MODE_ITERATIONS):
                 # Motor a: w_a' = al_a + be_a·v', F_a' = gg_a − hh_a·v'.
                 if sa == 0:
@@ -246,7 +246,14 @@ class Cart:
 
 
 def _next_mode(
-    s: int, g: float, g_new: float, dw: float, f: float, k: float, c: float, c_h: float,
+    s: int,
+    g: float,
+    g_new: float,
+    dw: float,
+    f: float,
+    k: float,
+    c: float,
+    c_h: float,
     dl: float,
 ) -> int:
     """The contact mode the solution asks for: ``s`` itself when consistent.

@@ -102,8 +102,8 @@ class CartParams:
     @property
     def metres_per_count(self) -> float:
         """Cart travel per quadrature count, 2π·d/(n·counts) (m): ≈ 1.534 µm by default."""
-        return 2.0 * math.pi * self.pinion_radius_m / (
-            self.gear_ratio * self.encoder_counts_per_turn
+        return (
+            2.0 * math.pi * self.pinion_radius_m / (self.gear_ratio * self.encoder_counts_per_turn)
         )
 
     @property

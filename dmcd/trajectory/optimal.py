@@ -29,7 +29,6 @@ from dmcd.trajectory.segments import advance
 Pieces = list[tuple[float, float]]
 
 
-
 class _Half:
     """The half-profile family for one set of bounds (all positive floats, SI)."""
 

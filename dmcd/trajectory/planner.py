@@ -37,8 +37,7 @@ def plan(x0: float, x1: float, limits: Limits, profile: str = "optimal") -> Traj
         else:
             sign = 1.0 if distance >= 0.0 else -1.0
             pieces = seed_pieces(seed_times(distance, v, a, j, s), s, sign)
-        traj = Trajectory.from_pieces(profile, (x0, 0.0, 0.0, 0.0), pieces,
-                                      end=(x1, 0.0, 0.0, 0.0))
+        traj = Trajectory.from_pieces(profile, (x0, 0.0, 0.0, 0.0), pieces, end=(x1, 0.0, 0.0, 0.0))
     except (OverflowError, ZeroDivisionError, ValueError) as exc:
         raise _out_of_range(x0, x1, limits, str(exc)) from exc
     _check_end(traj, x0, x1, limits)

@@ -96,8 +96,13 @@ def seed_times(distance: float, vmax: float, amax: float, jmax: float, smax: flo
 def accel_pieces(smax: float, t_d: float, t_j: float, t_a: float) -> list[tuple[float, float]]:
     """(snap, duration) of the seed's 7-piece acceleration phase, for a positive move."""
     return [
-        (smax, t_d), (0.0, t_j), (-smax, t_d), (0.0, t_a),
-        (-smax, t_d), (0.0, t_j), (smax, t_d),
+        (smax, t_d),
+        (0.0, t_j),
+        (-smax, t_d),
+        (0.0, t_a),
+        (-smax, t_d),
+        (0.0, t_j),
+        (smax, t_d),
     ]
 
 

@@ -71,9 +71,7 @@ class Trajectory:
         self.segments = tuple(segments)
         self.start = start
         self.end = end
-        self.duration = (
-            self.segments[-1].t0 + self.segments[-1].duration if self.segments else 0.0
-        )
+        self.duration = self.segments[-1].t0 + self.segments[-1].duration if self.segments else 0.0
         self._t0s = [seg.t0 for seg in self.segments]
         self._coef = [(seg.snap, seg.x0, seg.v0, seg.a0, seg.j0) for seg in self.segments]
 
