@@ -600,8 +600,27 @@ def _encode(obj: Mapping[str, Any]) -> bytes:
     return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode("ascii") + b"\n"
 
 
+@dataclass(frozen=True)
+class Encoded:
+    """A result already encoded (:meth:`of`): :func:`response` puts its bytes in as they
+    are, so that a result answered to many requests (``status`` within one cycle) is
+    encoded once, not once per request."""
+
+    json: bytes
+    """Compact ASCII JSON text, no newline."""
+
+    @classmethod
+    def of(cls, result: Any) -> Encoded:
+        """Raises ValueError (NaN, ±inf) or TypeError for a non-JSON result."""
+        text = json.dumps(result, allow_nan=False, separators=(",", ":")).encode("ascii")
+        return cls(text)
+
+
 def response(id: Id, result: Any) -> bytes:
     """A result line. Raises ValueError (NaN, ±inf) or TypeError for a non-JSON result."""
+    if isinstance(result, Encoded):
+        head = json.dumps(id, separators=(",", ":")).encode("ascii")
+        return b'{"jsonrpc":"2.0","id":' + head + b',"result":' + result.json + b"}\n"
     return _encode({"jsonrpc": "2.0", "id": id, "result": result})
 
 
