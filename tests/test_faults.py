@@ -12,6 +12,7 @@ the daemon never raising.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Iterator
@@ -28,7 +29,7 @@ from dmcd.runtime.clock import LockstepClock
 from dmcd.runtime.recorder import read_recording
 from dmcd.schema import Config
 from dmcd.server.daemon import Daemon
-from dmcd.server.protocol import Request, RpcError
+from dmcd.server.protocol import Encoded, Request, RpcError
 from dmcd.sim import SimulatedCart
 
 
@@ -66,7 +67,9 @@ class Harness:
         return self.daemon.dispatch(None, Request(self.next_id, method, params, False))  # type: ignore[arg-type]
 
     def status(self) -> dict[str, Any]:
-        result: dict[str, Any] = self.call("status")
+        encoded = self.call("status")  # encoded once per cycle, as the socket sends it
+        assert isinstance(encoded, Encoded)
+        result: dict[str, Any] = json.loads(encoded.json)
         return result
 
     def torques_nm(self) -> list[float]:
@@ -435,3 +438,22 @@ def test_a_slow_reboot_after_missing_feedback_still_sets_the_drive_up(
     h.until(lambda: h.status()["state"] == "holding", 300)
     h.cycles(300)
     assert h.status()["state"] == "holding"
+
+
+def test_a_crashing_command_server_leaves_the_cycle_and_the_recorder_running(
+    harness: Harness,
+) -> None:
+    h = harness
+
+    def broken(deadline_ns: int) -> None:
+        raise RuntimeError("a bug in the command server")
+
+    served = h.daemon.server.service
+    h.daemon.server.service = broken  # type: ignore[method-assign]
+    h.sim.drives[0].raise_fault(0x2310)
+    h.cycles(600)  # the fault is handled and its recording written without the server
+    h.daemon.server.service = served  # type: ignore[method-assign]
+    assert h.daemon.server_errors == 600
+    faulted(h, "emcy")
+    h.recording("EMCY 0x2310")
+    recover(h)

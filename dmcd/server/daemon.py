@@ -95,7 +95,10 @@ class Daemon:
         self.stop_reason: str | None = None
         self.exit_stop_planned = False
         self.status_k = -1
+        self.server_errors = 0
         self.status_cache: dict[str, Any] = {}
+        self.status_json: protocol.Encoded | None = None
+        self.status_json_of: dict[str, Any] | None = None
         self.disabled_after = True
         m, q = config.move, config.supervisor
         self.quickstop_limits = Limits(m.vmax, max(m.amax, q.quickstop_amax),
@@ -296,7 +299,13 @@ class Daemon:
             if streak is not None:
                 self.runner.trip(streak)
         self._after_cycle(t)
-        self.server.service(service_until_ns)
+        try:
+            self.server.service(service_until_ns)
+        except Exception:  # a bug in the command server: the cycle and recorder go on
+            self.server_errors += 1
+            if self.server_errors <= 10 or self.server_errors % 1000 == 0:
+                log.exception("command server failed; the cycle goes on",
+                              errors=self.server_errors)  # fmt: skip
         if self.recorder.busy:  # a flight recording is written in what is left
             self.recorder.step(service_until_ns)
         return t
@@ -581,7 +590,10 @@ class Daemon:
         return {"file": str(path)}
 
     def _rpc_status(self, p: dict[str, Any]) -> Any:
-        return self._status()
+        status = self._status()
+        if self.status_json_of is not status:  # encoded once per build, for every poller
+            self.status_json, self.status_json_of = protocol.Encoded.of(status), status
+        return self.status_json
 
     def _rpc_subscribe(self, client: Client, p: dict[str, Any]) -> Any:
         client.subscription = {"fields": p["fields"], "rate_hz": p["rate_hz"]}
@@ -593,6 +605,8 @@ class Daemon:
         return {}
 
     def _rpc_wait(self, client: Client, request: Request, p: dict[str, Any]) -> Any:
+        if request.is_notification:  # never answered (JSON-RPC): nothing to wait for
+            return None
         self.waiters.append(Waiter(client, request.id, p["until"], self.t_s + p["timeout"]))
         return DEFERRED
 
