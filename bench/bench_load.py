@@ -24,7 +24,6 @@ import asyncio
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -34,24 +33,14 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_realtime import rpc
+
 WARM_UP_S = 1.0
 REQUEST = b'{"jsonrpc":"2.0","id":%d,"method":"status"}\n'
 
 
 # -- the daemon -----------------------------------------------------------------------------
-
-
-def rpc(path: Path, method: str, **params: Any) -> dict[str, Any]:
-    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-        s.settimeout(10.0)
-        s.connect(str(path))
-        s.sendall(json.dumps({"jsonrpc": "2.0", "id": 1, "method": method,
-                              "params": params}).encode() + b"\n")  # fmt: skip
-        f = s.makefile("rb")
-        while True:
-            doc = json.loads(f.readline())
-            if doc.get("id") == 1:
-                return doc  # type: ignore[no-any-return]
 
 
 class DaemonProcess:

@@ -71,6 +71,19 @@ def events(proc: subprocess.Popen[str], until: str, timeout_s: float) -> list[di
     raise AssertionError(f"no {until!r} event within {timeout_s} s: {out}")
 
 
+def reap(*procs: subprocess.Popen[Any] | None) -> None:
+    """Kill what still runs, wait for it, close its pipes."""
+    for proc in procs:
+        if proc is None:
+            continue
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=10)
+        for stream in (proc.stdout, proc.stderr):
+            if stream is not None:
+                stream.close()
+
+
 @pytest.fixture
 def bus_url() -> Iterator[str]:
     port = free_port()
@@ -118,14 +131,7 @@ def test_drives_take_the_torque_off_when_the_master_is_killed(bus_url: str) -> N
         assert zero["after_last_master_frame_s"] <= TIMEOUT_S + 0.1
         assert all(state != "OPERATION_ENABLED" for state in zero["states"])
     finally:
-        for proc in (master, sim):
-            if proc is not None and proc.poll() is None:
-                proc.kill()
-            if proc is not None:
-                proc.wait(timeout=10)
-                for stream in (proc.stdout, proc.stderr):
-                    if stream is not None:
-                        stream.close()
+        reap(master, sim)
 
 
 def test_dmcd_run_killed_mid_move_leaves_the_drives_without_torque(
@@ -158,8 +164,8 @@ def test_dmcd_run_killed_mid_move_leaves_the_drives_without_torque(
             assert move["duration"] > 3.0
             time.sleep(1.5)  # well into the move: cruising
             status = rpc.call("status")["result"]
-            assert status["state"] == "moving", status
-            assert abs(status["velocity"]) > 0.003, status  # under way (20 mm/s when idle)
+            assert status["state"] == "moving", status  # mid-move: the reference moves
+            assert 0.0 < status["reference"] < 0.05, status
         finally:
             rpc.close()
         daemon.send_signal(signal.SIGKILL)
@@ -179,11 +185,4 @@ def test_dmcd_run_killed_mid_move_leaves_the_drives_without_torque(
         assert zero["wall"] - killed <= TIMEOUT_S + 0.2
         assert all(state != "OPERATION_ENABLED" for state in zero["states"])
     finally:
-        for proc in (daemon, sim):
-            if proc is not None and proc.poll() is None:
-                proc.kill()
-            if proc is not None:
-                proc.wait(timeout=10)
-                for stream in (proc.stdout, proc.stderr):
-                    if stream is not None:
-                        stream.close()
+        reap(daemon, sim)

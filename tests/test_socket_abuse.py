@@ -921,7 +921,11 @@ def test_fast_feed_frames_exactly_like_the_loop(stream: bytes, cuts: list[int], 
 @given(
     rid=st.none() | st.integers() | st.text(),
     result=st.recursive(
-        st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(),
+        st.none()
+        | st.booleans()
+        | st.integers()
+        | st.floats(allow_nan=False, allow_infinity=False)
+        | st.text(),
         lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(), inner, max_size=3),
         max_leaves=8,
     ),

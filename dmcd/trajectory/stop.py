@@ -306,8 +306,8 @@ def _build(start: State, plan: Plan, sign: float) -> Trajectory:
                 cur = [t, dt, snap, x, v, a, j]
             x, v, a, j = advance(cur[3], cur[4], cur[5], cur[6], snap, cur[1])
             t = cur[0] + cur[1]
-        if knot is not None:
-            a, j = sign * knot[0] + 0.0, sign * knot[1] + 0.0
+        if knot is not None and (cur is not None or segs):  # nothing ran yet: the state
+            a, j = sign * knot[0] + 0.0, sign * knot[1] + 0.0  # itself is exact
             if cur is not None:
                 segs.append(Segment(*cur))
                 cur = None
