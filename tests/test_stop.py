@@ -23,7 +23,7 @@ from dmcd.errors import PlanningError
 from dmcd.trajectory import Limits, State, Trajectory, plan, plan_stop
 from dmcd.trajectory.seed_profile import seed_times
 from dmcd.trajectory.segments import advance
-from tests.trajectory_checks import segment_extremes
+from tests.trajectory_checks import critical_taus, segment_extremes
 
 REL = 1e-9
 CART = Limits(vmax=0.04, amax=0.02, jmax=0.03, smax=0.1)  # dmcd.schema MoveConfig defaults
@@ -131,15 +131,7 @@ def v_range(traj: Trajectory) -> tuple[float, float]:
     """Exact (min v, max v) of a trajectory: its start, every segment end, every a = 0."""
     lo = hi = traj.start[1]
     for seg in traj.segments:
-        taus = [seg.duration]
-        if seg.snap != 0.0:
-            disc = seg.j0 * seg.j0 - 2.0 * seg.snap * seg.a0
-            if disc >= 0.0:
-                r = math.sqrt(disc)
-                taus += [(-seg.j0 + r) / seg.snap, (-seg.j0 - r) / seg.snap]
-        elif seg.j0 != 0.0:
-            taus.append(-seg.a0 / seg.j0)
-        for tau in taus:
+        for tau in critical_taus(seg):
             if 0.0 <= tau <= seg.duration:
                 v = seg.at(tau)[1]
                 lo, hi = min(lo, v), max(hi, v)

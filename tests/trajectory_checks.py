@@ -5,9 +5,24 @@ from __future__ import annotations
 import math
 from bisect import bisect_right
 
-from dmcd.trajectory import Limits, Trajectory
+from dmcd.trajectory import Limits, Segment, Trajectory
 
 REL = 1e-9
+
+
+def critical_taus(seg: Segment) -> list[float]:
+    """Times in a segment where v or a may peak: its end, j = 0 (a's extremum) and the
+    roots of a = 0 (v's extrema); some may fall outside [0, duration]."""
+    taus = [seg.duration]
+    if seg.snap != 0.0:
+        taus.append(-seg.j0 / seg.snap)
+        disc = seg.j0 * seg.j0 - 2.0 * seg.snap * seg.a0
+        if disc >= 0.0:
+            r = math.sqrt(disc)
+            taus += [(-seg.j0 + r) / seg.snap, (-seg.j0 - r) / seg.snap]
+    elif seg.j0 != 0.0:
+        taus.append(-seg.a0 / seg.j0)
+    return taus
 
 
 def segment_extremes(traj: Trajectory) -> tuple[float, float, float, float]:
@@ -15,16 +30,7 @@ def segment_extremes(traj: Trajectory) -> tuple[float, float, float, float]:
     vmax = amax = jmax = smax = 0.0
     for seg in traj.segments:
         smax = max(smax, abs(seg.snap))
-        taus = [seg.duration * k / 32.0 for k in range(33)]
-        # a is quadratic in tau: its extremum where j = 0; v cubic: extrema where a = 0
-        if seg.snap != 0.0:
-            taus.append(-seg.j0 / seg.snap)
-            disc = seg.j0 * seg.j0 - 2.0 * seg.snap * seg.a0
-            if disc >= 0.0:
-                r = math.sqrt(disc)
-                taus += [(-seg.j0 + r) / seg.snap, (-seg.j0 - r) / seg.snap]
-        elif seg.j0 != 0.0:
-            taus.append(-seg.a0 / seg.j0)
+        taus = [seg.duration * k / 32.0 for k in range(33)] + critical_taus(seg)
         for tau in taus:
             if 0.0 <= tau <= seg.duration:
                 _, v, a, j = seg.at(tau)
