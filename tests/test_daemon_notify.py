@@ -156,12 +156,14 @@ def start(tmp_path: Path) -> Iterator[Start]:
     """Start ``dmcd run`` under this test's "systemd"; every one is killed at teardown."""
     started: list[Service] = []
 
-    def start_service(*args: str, watchdog_pid: str = "$$") -> Service:
+    def start_service(
+        *args: str, watchdog_pid: str = "$$", watchdog_usec: int = WATCHDOG_USEC
+    ) -> Service:
         home = tmp_path / f"s{len(started)}"
         home.mkdir()
         notify = NotifySocket(home / "notify")
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "NOTIFY_SOCKET": str(notify.path),
-               "WATCHDOG_USEC": str(WATCHDOG_USEC)}  # fmt: skip
+               "WATCHDOG_USEC": str(watchdog_usec)}  # fmt: skip
         env.pop("WATCHDOG_PID", None)
         socket_path = home / "dmcd.sock"
         log_path = home / "daemon.log"
@@ -235,27 +237,36 @@ def test_ready_comes_once_the_drives_are_enabled_and_holding(start: Start) -> No
     assert "configuring drives" in service.log()
 
 
+PACING_USEC = 1_000_000
+PACING_S = PACING_USEC / 1e6
+"""WatchdogSec=1 for the pacing test: CI's VM has stalled this process for 0.1 s (a clean
+run faulted on overruns), which at 0.2 s would withhold a ping; 1 s rides that out."""
+
+
 def test_watchdog_pings_every_half_interval_while_healthy(start: Start) -> None:
-    service = start()
+    # the overrun fault (100 skipped in 1000 cycles) is tested in test_supervisor and
+    # test_faults; here a VM stall of up to half a second must not end the healthy run
+    service = start("--set", "supervisor.overrun_skipped=500", watchdog_usec=PACING_USEC)
     ready = service.wait_ready()
     assert _call(service, "move", position=0.002)["to"] == 0.002  # a busy cycle: still healthy
-    time.sleep(2.5)
+    time.sleep(5.5)
     assert service.alive(), service.log()
-    assert _call(service, "status")["state"] in ("moving", "holding")
+    status = _call(service, "status")
+    assert status["state"] in ("moving", "holding"), status
     times = service.notify.watchdog_times(ready.t)
     assert len(times) >= 10, service.notify.snapshot()
     gaps = [times[0] - ready.t, *_gaps(times)]  # from READY=1 to the first, then between
     between = gaps[1:]
     print(
-        f"\nWATCHDOG_USEC={WATCHDOG_USEC}: {len(times)} pings in {times[-1] - ready.t:.2f} s, "
+        f"\nWATCHDOG_USEC={PACING_USEC}: {len(times)} pings in {times[-1] - ready.t:.2f} s, "
         f"first {gaps[0] * 1e3:.1f} ms after READY=1, then gaps median "
         f"{statistics.median(between) * 1e3:.1f} ms, min {min(between) * 1e3:.1f} ms, "
         f"max {max(between) * 1e3:.1f} ms"
     )
     # WATCHDOG=1 at least every WATCHDOG_USEC/2; a gap of WATCHDOG_USEC would be a kill
-    assert max(gaps) < WATCHDOG_S, gaps
-    assert statistics.median(gaps) <= 0.6 * WATCHDOG_S, gaps
-    assert statistics.median(gaps) >= 0.25 * WATCHDOG_S, gaps  # paced, not every cycle
+    assert max(gaps) < PACING_S, gaps
+    assert statistics.median(gaps) <= 0.6 * PACING_S, gaps
+    assert statistics.median(gaps) >= 0.25 * PACING_S, gaps  # paced, not every cycle
     assert all(d.pid == service.proc.pid for d in service.notify.snapshot())
     _stop(service)
 

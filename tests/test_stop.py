@@ -199,9 +199,11 @@ def check_against_stage1(traj: Trajectory, state: State, lim: Limits) -> None:
     lo, hi = v_range(traj)
     a_ext = state[2] + state[3] * abs(state[3]) / (2.0 * lim.smax)
     vscale = abs(state[1]) + abs(v1) + max(abs(state[2]), abs(a_ext)) * t1
-    # v between 0 and stage 1's velocities, to rounding of the velocities involved
-    assert lo >= min(lo1, 0.0) - REL * vscale, (lo, lo1)
-    assert hi <= max(hi1, 0.0) + REL * vscale, (hi, hi1)
+    # v between 0 and stage 1's velocities, to rounding of the velocities involved; at
+    # least one denormal step (5e-324), which a relative tolerance of denormals underflows
+    tol = max(REL * vscale, math.ulp(0.0))
+    assert lo >= min(lo1, 0.0) - tol, (lo, lo1)
+    assert hi <= max(hi1, 0.0) + tol, (hi, hi1)
     # duration: at most stage 1 and the time-optimal deceleration from its end velocity; a
     # rounding-level v1 (1e-13 of the scale) is no motion, so allow its deceleration time
     bound = t1 + decel_time(abs(v1), lim)
@@ -225,6 +227,19 @@ def touching_state(fraction: float) -> State:
 @example((touching_state(0.1475), TOUCHING))  # stage 1 alone would pass vmax by 1 %
 @example((touching_state(0.4999), TOUCHING))  # just before the velocity peak
 @example((plan(0.05, 0.1, CART).sample(2.0), CART))  # the seed's Figure 3 move
+# 1e-45 s into a move (a clean clone's draw): the plateau root lies 88 decades below amax,
+# where false position alone crept and ran out of steps, so the stop reversed by 0.1 %
+@example(
+    (
+        (
+            1.4575967371319661e-179,
+            7.581152301590188e-135,
+            2.95729275229758e-90,
+            7.69063424211239e-46,
+        ),
+        Limits(vmax=0.04, amax=0.02, jmax=0.03, smax=0.1),
+    )
+)
 def test_stop_from_a_planned_move_is_within_all_limits(case: tuple[State, Limits]) -> None:
     state, lim = case
     if state[1:] == (0.0, 0.0, 0.0):

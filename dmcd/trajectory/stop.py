@@ -259,23 +259,31 @@ def _root(
     if f_hi <= tol:
         return hi
     side = 0
-    for _ in range(100):
+    stalled = False
+    for _ in range(200):
         if hi - lo <= 4e-16 * hi:
             break
-        # from the lower end: exact when the root is many decades below hi (lo = 0)
-        x = lo + (hi - lo) * (-f_lo / (f_hi - f_lo))
+        if stalled and lo > 0.0 and hi > 1e3 * lo:
+            # false position creeps (x doubles per step) across a bracket of many decades,
+            # e.g. a root at 6e-90 in [1e-133, 0.02]: bisect in log scale instead
+            x = math.sqrt(lo) * math.sqrt(hi)
+        else:
+            # from the lower end: exact when the root is many decades below hi (lo = 0)
+            x = lo + (hi - lo) * (-f_lo / (f_hi - f_lo))
         if not lo < x < hi:
             x = 0.5 * (lo + hi)
         fx = f(x)
         if abs(fx) <= tol:
             return x
         if fx < 0.0:
-            if side == -1:  # the same end kept twice: shrink the other's weight
+            stalled = side == -1
+            if stalled:  # the same end kept twice: shrink the other's weight
                 m = 1.0 - fx / f_lo
                 f_hi *= m if m > 0.0 else 0.5
             lo, f_lo, side = x, fx, -1
         else:
-            if side == 1:
+            stalled = side == 1
+            if stalled:
                 m = 1.0 - fx / f_hi
                 f_lo *= m if m > 0.0 else 0.5
             hi, f_hi, side = x, fx, 1
