@@ -31,6 +31,8 @@ import pytest
 from dmcd.errors import ConfigError
 from dmcd.runtime import rt
 from dmcd.runtime.clock import (
+    BIN_NS,
+    LINEAR_NS,
     CycleStats,
     LockstepClock,
     RealTimeClock,
@@ -278,8 +280,10 @@ def test_stats_percentiles_match_numpy() -> None:
     s = stats.summary()
     got_j = [s["jitter_p50_ns"], s["jitter_p99_ns"], s["jitter_p999_ns"], s["jitter_max_ns"]]
     got_c = [s["compute_p50_ns"], s["compute_p99_ns"], s["compute_p999_ns"], s["compute_max_ns"]]
-    assert got_j == pytest.approx(_expected(jitter), rel=1e-12)
-    assert got_c == pytest.approx(_expected(compute), rel=1e-12)
+    # percentiles off the 1 µs histogram: within one bin of numpy's; the max exact
+    assert got_j[:3] == pytest.approx(_expected(jitter)[:3], abs=BIN_NS)
+    assert got_c[:3] == pytest.approx(_expected(compute)[:3], abs=BIN_NS)
+    assert got_j[3] == int(jitter.max()) and got_c[3] == int(compute.max())
     assert s["window"] == s["cycles"] == 5_000
     assert (s["overruns"], s["skipped"], s["missed_ratio"]) == (0, 0, 0.0)
     assert s["jitter_worst_ns"] == int(jitter.max())
@@ -295,7 +299,9 @@ def test_stats_ring_wraps_and_keeps_the_last_entries() -> None:
     s = stats.summary()
     last = jitter[-1_000:]
     got = [s["jitter_p50_ns"], s["jitter_p99_ns"], s["jitter_p999_ns"], s["jitter_max_ns"]]
-    assert got == pytest.approx(_expected(last), rel=1e-12)
+    # the histogram forgot the 1 500 entries the ring overwrote: only the last 1 000 count
+    assert got[:3] == pytest.approx(_expected(last)[:3], abs=BIN_NS)
+    assert got[3] == int(last.max())
     assert np.array_equal(stats.jitter_ns(), last)
     assert np.array_equal(stats.compute_ns(), np.arange(1_500, 2_500))
     assert (s["cycles"], s["window"]) == (2_500, 1_000)
@@ -305,6 +311,41 @@ def test_stats_ring_wraps_and_keeps_the_last_entries() -> None:
     stats.reset()
     assert stats.summary()["cycles"] == 0
     assert len(stats.jitter_ns()) == 0
+    stats.record(5_000, 7_000, 0)  # after a reset, only what comes next counts
+    s = stats.summary()  # one value: its bin's centre would exceed it, the max caps it
+    assert s["jitter_p50_ns"] == 5_000.0 and s["compute_p999_ns"] == 7_000.0, s
+
+
+def test_stats_percentiles_beyond_the_linear_range_and_below_zero() -> None:
+    """Beyond 10 ms a bin spans a power of two: within it, and never above the max; an
+    early wake (negative jitter) counts in the lowest bin."""
+    rng = np.random.default_rng(7)
+    far = rng.integers(LINEAR_NS, 40 * LINEAR_NS, 2_000)
+    stats = CycleStats(size=4_096)
+    for v in far.tolist():
+        stats.record(v, -5, 0)
+    s = stats.summary()
+    for key, want in zip(("p50", "p99", "p999"), _expected(far), strict=False):
+        got = s[f"jitter_{key}_ns"]
+        assert want / 2 <= got <= 2 * want and got <= far.max(), (key, got, want)
+    assert s["jitter_max_ns"] == int(far.max())
+    assert s["compute_p50_ns"] == -5.0 and s["compute_max_ns"] == -5  # capped by the max
+
+
+def test_stats_summary_tracks_numpy_over_a_long_wrapping_run() -> None:
+    """Many wraps of a small ring, a drifting distribution: the histogram's counts follow
+    the ring exactly (an entry leaves its bin when overwritten)."""
+    rng = np.random.default_rng(11)
+    stats = CycleStats(size=500)
+    values = np.concatenate([rng.integers(k * 50_000, k * 50_000 + 90_000, 700) for k in range(9)])
+    for i, v in enumerate(values.tolist()):
+        stats.record(v, v // 2, 0)
+        if i % 997 == 0 or i == len(values) - 1:
+            held = values[max(0, i + 1 - 500) : i + 1]
+            s = stats.summary()
+            got = [s["jitter_p50_ns"], s["jitter_p99_ns"], s["jitter_p999_ns"]]
+            assert got == pytest.approx(_expected(held)[:3], abs=BIN_NS), i
+            assert s["compute_max_ns"] == int(held.max()) // 2
 
 
 def test_stats_empty_summary_is_all_keys_and_plain_json() -> None:

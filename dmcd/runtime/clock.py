@@ -282,21 +282,46 @@ class RealTimeClock:
 _QUANTILES = (50.0, 99.0, 99.9)
 _QUANTILE_KEYS = ("p50", "p99", "p999")
 
+BIN_NS = 1_000
+"""Histogram resolution: 1 µs bins up to :data:`LINEAR_NS`; percentiles to within a bin."""
+LINEAR_NS = 10_000_000
+_LINEAR_BINS = LINEAR_NS // BIN_NS
+_LOG_BASE = LINEAR_NS.bit_length()  # from 10 ms up: one bin per power of two
+_BINS = _LINEAR_BINS + 64 - _LOG_BASE + 1
+
+
+def _bin(x: int) -> int:
+    """The histogram bin of ``x`` ns (negative: bin 0; 10 ms and beyond: power-of-2 bins)."""
+    if x < LINEAR_NS:
+        return x // BIN_NS if x > 0 else 0
+    return _LINEAR_BINS + x.bit_length() - _LOG_BASE
+
+
+def _bin_value(b: int) -> float:
+    """The value a bin stands for: its centre (the centre of [2^k, 2^(k+1)) beyond 10 ms)."""
+    if b < _LINEAR_BINS:
+        return (b + 0.5) * BIN_NS
+    return 1.5 * 2.0 ** (b - _LINEAR_BINS + _LOG_BASE - 1)
+
 
 class CycleStats:
     """Per-cycle start jitter and compute time (ns) in a preallocated ring, plus counters.
 
     ``record`` is O(1) and allocates nothing: two ``array('q')`` rings of ``size``
-    entries, a write index, the counters and the worst values since the start.
-    ``summary`` computes the percentiles over the ring (the last ``size`` cycles) with
-    numpy; at the default 65 536 entries that costs 1–2 ms on the 2-core dev machine, so call it
-    between cycles when there is slack, not every cycle.
+    entries, a histogram of each ring's contents (1 µs bins to 10 ms, then one per power of
+    two) updated as entries enter and leave, a write index, the counters and the worst
+    values since the start. ``summary`` reads the percentiles over the ring (the last
+    ``size`` cycles) off the histograms in tens of µs, to within one bin of numpy's
+    (1 µs below 10 ms), where a sort of the 65 536 entries took 0.7 ms between two cycles;
+    the ring itself stays exact, for ``jitter_ns()`` and the max.
     """
 
     __slots__ = (
         "_compute",
+        "_compute_hist",
         "_i",
         "_jitter",
+        "_jitter_hist",
         "cycles",
         "overruns",
         "size",
@@ -311,19 +336,27 @@ class CycleStats:
         self.size = size
         self._jitter = array("q", bytes(8 * size))
         self._compute = array("q", bytes(8 * size))
+        self._jitter_hist = array("q", bytes(8 * _BINS))
+        self._compute_hist = array("q", bytes(8 * _BINS))
         self._i = 0
         self.cycles = 0
         self.overruns = 0  # cycles that followed an overrun (skipped > 0)
         self.skipped = 0  # deadlines skipped in all
         self.worst_jitter_ns = 0
         self.worst_compute_ns = 0
-        # numpy imports parts of itself on the first percentile: do it now, at start-up
-        # (before the GC is frozen), not in the first ``status`` between two cycles.
-        np.percentile(np.zeros(2, dtype=np.int64), _QUANTILES)
+        # numpy imports parts of itself on first use: do it now, at start-up (before the
+        # GC is frozen), not in the first ``status`` between two cycles.
+        self.summary()
 
     def record(self, jitter_ns: int, compute_ns: int, skipped: int) -> None:
         """One cycle: its start jitter, the time it computed, the deadlines skipped before it."""
         i = self._i
+        jh, ch = self._jitter_hist, self._compute_hist
+        if self.cycles >= self.size:  # the ring is full: the entry overwritten leaves
+            jh[_bin(self._jitter[i])] -= 1
+            ch[_bin(self._compute[i])] -= 1
+        jh[_bin(jitter_ns)] += 1
+        ch[_bin(compute_ns)] += 1
         self._jitter[i] = jitter_ns
         self._compute[i] = compute_ns
         i += 1
@@ -342,6 +375,8 @@ class CycleStats:
         self._i = 0
         self.cycles = self.overruns = self.skipped = 0
         self.worst_jitter_ns = self.worst_compute_ns = 0
+        for hist in (self._jitter_hist, self._compute_hist):
+            np.frombuffer(hist, dtype=np.int64)[:] = 0
 
     def window(self) -> int:
         """How many of the last cycles the ring holds."""
@@ -364,9 +399,11 @@ class CycleStats:
     def summary(self) -> dict[str, float | int]:
         """Counters, and p50/p99/p99.9/max of jitter and compute time (ns) over the ring.
 
-        ``*_max_ns`` is over the ring; ``*_worst_ns`` over every cycle since the start.
-        ``missed_ratio`` = deadlines skipped / deadlines due. With nothing recorded the
-        percentiles are 0.
+        Percentiles interpolate between ranks as numpy's default does, with each ranked
+        value read as its bin's centre: within :data:`BIN_NS` of numpy's below 10 ms, and
+        never beyond the ring's max. ``*_max_ns`` is exact, over the ring; ``*_worst_ns``
+        over every cycle since the start. ``missed_ratio`` = deadlines skipped / deadlines
+        due. With nothing recorded the percentiles are 0.
         """
         n = self.window()
         out: dict[str, float | int] = {
@@ -376,19 +413,32 @@ class CycleStats:
             "missed_ratio": self.skipped / (self.cycles + self.skipped) if self.cycles else 0.0,
             "window": n,
         }
-        for name, ring, worst in (
-            ("jitter", self._jitter, self.worst_jitter_ns),
-            ("compute", self._compute, self.worst_compute_ns),
+        for name, ring, hist, worst in (
+            ("jitter", self._jitter, self._jitter_hist, self.worst_jitter_ns),
+            ("compute", self._compute, self._compute_hist, self.worst_compute_ns),
         ):
-            data = np.frombuffer(ring, dtype=np.int64)[:n]
             if n:
-                qs = np.percentile(data, _QUANTILES)
-                for key, q in zip(_QUANTILE_KEYS, qs, strict=True):
-                    out[f"{name}_{key}_ns"] = float(q)
-                out[f"{name}_max_ns"] = int(data.max())
+                top = int(np.frombuffer(ring, dtype=np.int64)[:n].max())
+                cum = np.cumsum(np.frombuffer(hist, dtype=np.int64))
+                for key, value in zip(_QUANTILE_KEYS, _quantiles(cum, n, top), strict=True):
+                    out[f"{name}_{key}_ns"] = value
+                out[f"{name}_max_ns"] = top
             else:
                 for key in _QUANTILE_KEYS:
                     out[f"{name}_{key}_ns"] = 0.0
                 out[f"{name}_max_ns"] = 0
             out[f"{name}_worst_ns"] = worst
         return out
+
+
+def _quantiles(cum: npt.NDArray[np.int64], n: int, top: int) -> list[float]:
+    """The percentiles :data:`_QUANTILES` of ``n`` values, from their cumulative histogram."""
+    # numpy's "linear" method: between the values of ranks floor(h) and ceil(h)
+    hs = [(n - 1) * q / 100.0 for q in _QUANTILES]
+    ranks = [r for h in hs for r in (int(h), min(int(h) + 1, n - 1))]
+    bins = np.searchsorted(cum, ranks, side="right").tolist()
+    values = [min(_bin_value(b), top) for b in bins]
+    return [
+        lo + (h - int(h)) * (hi - lo)
+        for h, lo, hi in zip(hs, values[0::2], values[1::2], strict=True)
+    ]

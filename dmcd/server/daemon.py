@@ -634,7 +634,7 @@ class Daemon:
 
     def _build_status(self) -> dict[str, Any]:
         loop = self.loop
-        if self.t_s - self.stats_cache_t > 0.5:  # percentiles cost ~1 ms: not every call
+        if self.t_s - self.stats_cache_t > 0.5:  # percentiles cost ~0.1 ms: not every call
             self.stats_cache = self.stats.summary()
             self.stats_cache_t = self.t_s
         cart = self.backend.cart
