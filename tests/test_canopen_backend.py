@@ -48,6 +48,7 @@ def test_open_backend_sets_up_and_enables_both_drives() -> None:
         states = [cia402.State(d.state) for d in backend.bus.drives]
         assert states == [cia402.State.OPERATION_ENABLED] * 2
         fb = backend.drives.sync(0.0)
+        assert backend.cart is not None
         assert fb.ok and fb.counts_a == backend.cart.encoder_counts()[0]
     finally:
         backend.close()

@@ -166,7 +166,7 @@ def test_schedule_disabled_never_leaves_move() -> None:
 # -- bumpless switching --------------------------------------------------------------------
 
 
-def random_inputs(rng: random.Random) -> tuple[float, ...]:
+def random_inputs(rng: random.Random) -> tuple[float, float, float, float, float]:
     """(e_pos, v_ref, a_ref, v, a) around the schedule's thresholds, so that zones change."""
     v_ref = rng.uniform(-1e-3, 1e-3)
     return (
@@ -272,8 +272,7 @@ def test_move_output_depends_on_velocity(nested: bool) -> None:
 
 def test_near_scales_the_position_and_velocity_gains() -> None:
     cfg = CascadeConfig(pos_kp=60.0, vel=PidConfig(kp=1600.0, ki=0.0))
-    kw = {"config": cfg, "near_pos_scale": 0.1, "near_vel_scale": 0.5, "max_switch_jump_nm": 1e6}
-    c = cascade(**kw)
+    c = cascade(config=cfg, near_pos_scale=0.1, near_vel_scale=0.5, max_switch_jump_nm=1e6)
     args = (1e-3, 0.0, 0.0, 1e-2, 0.0)
     move = c.force_n(*args, False, LIMIT_N)
     assert move == pytest.approx(1600.0 * (60.0 * 1e-3 - 1e-2), rel=1e-12)
@@ -789,7 +788,7 @@ def test_eps_bw_beyond_the_torque_limit_names_the_key() -> None:
     with pytest.raises(ConfigError, match=r"split\.eps_bw must be < 2·drives\.torque_max_nm"):
         apply_overrides(Config(), ["split.eps_bw=1.0"])
     with pytest.raises(ConfigError, match="delay_cycles"):
-        DirectDrives(CartParams(), 0.0, 1e-3, True)  # type: ignore[arg-type]
+        DirectDrives(CartParams(), 0.0, 1e-3, True)  # a bool is refused at run time
 
 
 @pytest.mark.parametrize(

@@ -133,7 +133,7 @@ def test_errors_over_the_socket_and_a_subscriber_next_to_a_commander(
         err = commander.call("move", position=5.0)["error"]
         assert err["code"] == -32001 and "soft limits" in err["message"]
         assert "result" in commander.call("move", position=0.001)
-        notes = []
+        notes: list[dict[str, Any]] = []
         while len(notes) < 50:
             doc = watcher.read()
             if doc.get("method") == "telemetry":

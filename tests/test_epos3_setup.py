@@ -159,6 +159,7 @@ def test_after_reset_communication_the_set_up_must_be_written_again(rig: Rig) ->
     finally:
         rig.sim.stop_thread()
     drive = rig.sim.drives[0]
-    assert drive.watches == () and drive.hb_period_ns == 0 and drive.nmt_state == 0x7F
+    assert len(drive.watches) == 0 and drive.hb_period_ns == 0 and drive.nmt_state == 0x7F
     rig.configure(setup_of(1))  # set up again: everything back and read back
-    assert [w.producer for w in drive.watches] == [MASTER] and drive.hb_period_ns == 50_000_000
+    watches = rig.sim.drives[0].watches  # looked up again: mypy narrowed the old one to ()
+    assert [w.producer for w in watches] == [MASTER] and drive.hb_period_ns == 50_000_000

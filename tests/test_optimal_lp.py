@@ -16,12 +16,12 @@ MARGIN = 0.005  # the issue's target: within 0.5 % of the LP bound
 
 def _random_cases(count: int, seed: int) -> list[tuple[float, tuple[float, float, float, float]]]:
     rng = random.Random(seed)
-    cases = []
+    cases: list[tuple[float, tuple[float, float, float, float]]] = []
     for _ in range(count):
         length = 10.0 ** rng.uniform(-3.0, 0.0)
-        limits = tuple(0.1 * 10.0 ** rng.uniform(-1.5, 1.5) for _ in range(4))
-        cases.append((length, limits))
-    return cases  # type: ignore[return-value]
+        vmax, amax, jmax, smax = (0.1 * 10.0 ** rng.uniform(-1.5, 1.5) for _ in range(4))
+        cases.append((length, (vmax, amax, jmax, smax)))
+    return cases
 
 
 # Moves in which the velocity bound is touched at the midpoint without a cruise (the

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from dmcd.runtime.supervisor import OFF, STOP, Supervisor
+from dmcd.runtime.supervisor import OFF, STOP, Fault, Supervisor
 from dmcd.schema import Config, SupervisorConfig
 
 CFG = SupervisorConfig()
@@ -22,7 +22,7 @@ def sup(**changes: float) -> Supervisor:
 
 def check(s: Supervisor, k: int, a: int = 0, b: int = 0, x_ref: float = 0.0,
           v_ref: float = 0.0, x: float = 0.0, force: float = 0.0, moving: bool = False,
-          stopping: bool = False):  # type: ignore[no-untyped-def]  # fmt: skip
+          stopping: bool = False) -> Fault | None:  # fmt: skip
     return s.check(a, b, x_ref, v_ref, x, force, 250.0, 0.0, 0.0, moving, k * T, stopping)
 
 
