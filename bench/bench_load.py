@@ -10,17 +10,24 @@ the overruns, skipped deadlines and the share of deadlines kept over the measure
 percentiles (from writing a request to reading its answer) and whether every request got
 exactly one answer, in order, on its connection ("nothing acknowledged is lost").
 
+With ``--subscribers N`` a third run has N connections subscribed to telemetry at
+``--sub-rate`` Hz each (default 1000, the most ``subscribe`` allows), each with a field list
+of its own (so that no two share an encoded line), and reports the notifications each got
+per second and how many the daemon's telemetry budget put off to a later cycle.
+
 Then (unless ``--no-profile``) it times, in this process (the daemon stepped in lockstep),
 what one ``status`` costs inside the daemon: parsing the line, the result (built once per
 cycle), encoding it, and the cycle statistics' percentiles ``status`` refreshes every 0.5 s.
 
-    python bench/bench_load.py [--seconds 30] [--clients 50] [--rate 100] [--json]
+    python bench/bench_load.py [--seconds 30] [--clients 50] [--rate 100]
+                               [--subscribers 64 [--sub-rate 1000]] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import itertools
 import json
 import os
 import signal
@@ -187,16 +194,67 @@ def load(path: Path, seconds: float, clients: int, rate: float) -> LoadResult:
     )  # fmt: skip
 
 
+# -- the subscribers ------------------------------------------------------------------------
+
+
+async def _subscriber(path: Path, fields: tuple[str, ...], rate: float, seconds: float) -> int:
+    """Subscribe, then count the telemetry lines read in ``seconds``."""
+    reader, writer = await asyncio.open_unix_connection(str(path), limit=1 << 20)
+    try:
+        params = {"fields": list(fields), "rate_hz": rate}
+        writer.write(json.dumps({"jsonrpc": "2.0", "id": 1, "method": "subscribe",
+                                 "params": params}).encode() + b"\n")  # fmt: skip
+        count = 0
+        loop = asyncio.get_running_loop()
+        end = loop.time() + seconds
+        while (left := end - loop.time()) > 0:
+            try:
+                line = await asyncio.wait_for(reader.readline(), left)
+            except TimeoutError:
+                break
+            if not line:
+                raise ConnectionError("the daemon closed the connection")
+            count += b'"telemetry"' in line
+        return count
+    finally:
+        writer.close()
+        await writer.wait_closed()
+
+
+def subscribe(path: Path, seconds: float, subscribers: int, rate: float) -> dict[str, Any]:
+    """``subscribers`` connections at ``rate`` Hz, each a field list of its own."""
+    from dmcd.server.protocol import TELEMETRY_FIELDS
+
+    lists = list(itertools.islice(itertools.permutations(TELEMETRY_FIELDS), subscribers))
+
+    async def all_of() -> list[int | BaseException]:
+        return await asyncio.gather(
+            *(_subscriber(path, f, rate, seconds) for f in lists), return_exceptions=True
+        )
+
+    outcomes = asyncio.run(all_of())
+    counts = [c for c in outcomes if isinstance(c, int)]
+    per_s = sorted(c / seconds for c in counts) or [0.0]
+    return {
+        "subscribers": subscribers, "rate_hz": rate, "failed": len(outcomes) - len(counts),
+        "notifications": sum(counts), "per_client_min_hz": per_s[0],
+        "per_client_median_hz": per_s[len(per_s) // 2], "per_client_max_hz": per_s[-1],
+    }  # fmt: skip
+
+
 # -- a run ----------------------------------------------------------------------------------
 
 
-def run(seconds: float, clients: int, rate: float) -> dict[str, Any]:
-    """A fresh daemon, idle (``clients`` 0) or loaded, for ``seconds``."""
+def run(
+    seconds: float, clients: int, rate: float, subscribers: int = 0, sub_rate: float = 1e3
+) -> dict[str, Any]:
+    """A fresh daemon, idle (``clients`` and ``subscribers`` 0) or loaded, for ``seconds``."""
     with DaemonProcess() as daemon:
         time.sleep(WARM_UP_S)
         before = daemon.status()["cycle"]
         loaded = load(daemon.path, seconds, clients, rate) if clients else None
-        if loaded is None:
+        subs = subscribe(daemon.path, seconds, subscribers, sub_rate) if subscribers else None
+        if loaded is None and subs is None:
             time.sleep(seconds)
         after = daemon.status()["cycle"]
         time.sleep(0.6)  # status caches its percentiles for 0.5 s: a fresh set
@@ -213,6 +271,9 @@ def run(seconds: float, clients: int, rate: float) -> dict[str, Any]:
     }  # fmt: skip
     if loaded is not None:
         out["load"] = {**asdict(loaded), "nothing_lost": loaded.nothing_lost}
+    if subs is not None:
+        server = final.get("server", {})
+        out["subscribe"] = {**subs, "telemetry_deferred": server.get("telemetry_deferred")}
     return out
 
 
@@ -281,16 +342,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=30.0, help="each run, s (30)")
     parser.add_argument("--clients", type=int, default=50, help="connections (50)")
     parser.add_argument("--rate", type=float, default=100.0, help="polls/s per client (100)")
+    parser.add_argument(
+        "--subscribers",
+        type=int,
+        default=0,
+        help="a third run: this many telemetry subscribers (0: none)",
+    )
+    parser.add_argument("--sub-rate", type=float, default=1e3, help="their rate, Hz (1000)")
     parser.add_argument("--no-idle", action="store_true", help="skip the idle run")
     parser.add_argument("--no-profile", action="store_true", help="skip the status profile")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     results = [] if args.no_idle else [run(args.seconds, 0, args.rate)]
     results.append(run(args.seconds, args.clients, args.rate))
+    if args.subscribers:
+        results.append(run(args.seconds, 0, args.rate, args.subscribers, args.sub_rate))
+    loaded = next(r for r in results if "load" in r)
     prof = None if args.no_profile else profile(args.clients * args.rate)
     if args.json:
         print(json.dumps({"runs": results, "status_profile": prof}, indent=2))
-        return 0 if results[-1]["load"]["nothing_lost"] else 1
+        return 0 if loaded["load"]["nothing_lost"] else 1
     print(
         "| run | cycles | jitter p50 | p99 | p99.9 | max | compute p99 | overruns | skipped "
         "| on time | requests/s | latency p50 | p99 | p99.9 | max | every request answered once |"
@@ -298,7 +369,10 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for r in results:
         ld = r.get("load")
+        sub = r.get("subscribe")
         name = f"{r['clients']} clients x {r['rate_hz']:g} Hz" if ld else "idle"
+        if sub:
+            name = f"{sub['subscribers']} subscribers x {sub['rate_hz']:g} Hz"
         tail = (
             f"| {ld['requests_per_s']:.0f} | {ld['latency_p50_ms']:.2f} ms "
             f"| {ld['latency_p99_ms']:.2f} ms | {ld['latency_p999_ms']:.2f} ms "
@@ -326,7 +400,16 @@ def main(argv: list[str] | None = None) -> int:
             f"{prof['summary_30000_us']:.0f} µs (30 000), "
             f"{prof['summary_65536_us']:.0f} µs (65 536, the ring full after 65 s)"
         )
-    return 0 if results[-1]["load"]["nothing_lost"] else 1
+    for r in results:
+        if sub := r.get("subscribe"):
+            print(
+                f"\n{sub['subscribers']} subscribers at {sub['rate_hz']:g} Hz, each a field list "
+                f"of its own: {sub['notifications']} notifications in {r['seconds']:g} s, per "
+                f"client {sub['per_client_min_hz']:.0f}/{sub['per_client_median_hz']:.0f}/"
+                f"{sub['per_client_max_hz']:.0f} Hz (min/median/max), "
+                f"{sub['telemetry_deferred']} put off by the budget, {sub['failed']} failed"
+            )
+    return 0 if loaded["load"]["nothing_lost"] else 1
 
 
 if __name__ == "__main__":

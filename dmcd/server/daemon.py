@@ -49,6 +49,11 @@ SERVICE_MARGIN_NS = 150_000
 ENABLED = cia402.State.OPERATION_ENABLED
 POST_FAULT_S = 0.5
 """A fault's flight recording ends this long after it, so that it shows the reaction."""
+TELEMETRY_BUDGET_NS = 100_000
+"""Per cycle, telemetry lines are encoded for at most this long. One line per distinct
+field list is shared by every subscriber that asked for it; subscribers beyond the budget
+stay due and are served first in the next cycle, so many clients lower their rate, never
+the cycle's."""
 WATCHDOG_MAX_SKIPPED_SHARE = 0.5
 """WATCHDOG=1 is withheld when more than this share of the deadlines since the last one
 were skipped: the cycle no longer keeps its period."""
@@ -96,6 +101,9 @@ class Daemon:
         self.exit_stop_planned = False
         self.status_k = -1
         self.server_errors = 0
+        self.telemetry_clock_ns = time.monotonic_ns  # its pacing and budget (tests: a fake)
+        self.telemetry_from = 0  # the subscriber served first in the next cycle
+        self.telemetry_deferred = 0  # notifications put off to a later cycle by the budget
         self.status_cache: dict[str, Any] = {}
         self.status_json: protocol.Encoded | None = None
         self.status_json_of: dict[str, Any] | None = None
@@ -278,12 +286,37 @@ class Daemon:
             self.settled_since = None
         if self.waiters:
             self._check_waiters(t)
-        now = time.monotonic_ns()
-        for client in self.server.clients:
+        if self.server.clients:
+            self._telemetry()
+
+    def _telemetry(self) -> None:
+        """Notifications to the subscribers that are due, within :data:`TELEMETRY_BUDGET_NS`."""
+        clients = self.server.clients
+        n = len(clients)
+        first = self.telemetry_from % n
+        clock_ns = self.telemetry_clock_ns
+        now = clock_ns()
+        lines: dict[tuple[str, ...], bytes] = {}
+        values: dict[str, Any] | None = None
+        for i in range(n):
+            client = clients[(first + i) % n]
             sub = client.subscription
-            if sub is not None and now >= client.next_notify_ns:
-                client.next_notify_ns = now + int(1e9 / sub["rate_hz"])
-                client.send(protocol.notification("telemetry", self._fields(sub["fields"])))
+            if sub is None or now < client.next_notify_ns:
+                continue
+            fields = sub["fields"]
+            line = lines.get(fields)
+            if line is None:
+                if lines and clock_ns() - now > TELEMETRY_BUDGET_NS:
+                    self.telemetry_from = (first + i) % n  # first in the next cycle
+                    self.telemetry_deferred += 1
+                    return
+                if values is None:
+                    values = self._values()
+                line = protocol.notification("telemetry", {f: values[f] for f in fields})
+                lines[fields] = line
+            client.next_notify_ns = now + int(1e9 / sub["rate_hz"])
+            client.send(line)
+        self.telemetry_from = first
 
     def step(self, timing: CycleTiming, service_until_ns: int) -> float:
         """One cycle at ``timing``, then the work between cycles: the socket is served
@@ -659,20 +692,25 @@ class Daemon:
                 for d in self.bus.drives
             ],
             "bus_anomalies": {k: v for k, v in self.bus.anomalies.items() if v},
+            "server": {
+                "clients": len(self.server.clients),
+                "errors": self.server_errors,
+                "telemetry_deferred": self.telemetry_deferred,
+            },
             "cycle": self.stats_cache,
         })  # fmt: skip
         return status
 
-    def _fields(self, fields: tuple[str, ...]) -> dict[str, Any]:
+    def _values(self) -> dict[str, Any]:
+        """Every telemetry field's value in this cycle, JSON-safe."""
         loop = self.loop
-        values = {
+        values: dict[str, Any] = _finite({
             "t": self.t_s, "x": loop.x_meas, "v": loop.v_hat, "x_ref": loop.x_ref,
             "v_ref": loop.v_ref, "a_ref": loop.a_ref, "u": loop.u_nm, "tau_a": loop.tau_a_nm,
             "tau_b": loop.tau_b_nm, "preload": loop.preload_nm, "zone": loop.zone,
             "state": self.state, "jitter_us": self.last_jitter_ns / 1e3,
-        }  # fmt: skip
-        out: dict[str, Any] = _finite({f: values.get(f) for f in fields})
-        return out
+        })  # fmt: skip
+        return values
 
 
 def _finite(obj: Any) -> Any:
