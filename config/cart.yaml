@@ -44,6 +44,7 @@ daemon:
   socket_path: /run/dmcd/dmcd.sock
   soft_min_m: 0.0              # the travel of the cart: set yours
   soft_max_m: 0.5
+  homed_at_start: false        # incremental encoders: set_position at the mark before moves
   fifo_priority: 80
   lock_memory: true
   state_dir: /var/lib/dmcd     # flight recordings (systemd StateDirectory=dmcd)

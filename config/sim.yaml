@@ -146,6 +146,7 @@ daemon:
   soft_min_m: -1.0
   soft_max_m: 1.0
   start_position_m: 0.0
+  homed_at_start: true         # the simulator knows where its cart is
   fifo_priority: 80
   lock_memory: true
   settle_window_s: 0.05

@@ -173,6 +173,9 @@ class DaemonConfig:
     soft_min_m: float = -1.0
     soft_max_m: float = 1.0
     start_position_m: float = 0.0  # the simulated cart's start (simulated drives only)
+    # the coordinate is known at start-up (the simulator's is); false on a real cart, whose
+    # incremental encoders start from 0 wherever it stands: moves wait for set_position
+    homed_at_start: bool = True
     fifo_priority: int = 80  # 0: leave the scheduler alone
     lock_memory: bool = True
     settle_window_s: float = 0.05  # "settled": within the tolerance this long
@@ -190,6 +193,8 @@ class DaemonConfig:
             raise ConfigError(
                 f"soft_min_m ({self.soft_min_m}) must be below soft_max_m ({self.soft_max_m})"
             )
+        if not isinstance(self.homed_at_start, bool):
+            raise ConfigError(f"homed_at_start must be true or false, got {self.homed_at_start!r}")
         if not 0 <= self.fifo_priority <= 99:
             raise ConfigError(
                 f"fifo_priority must be in 0..99 (0 = off), got {self.fifo_priority!r}"

@@ -28,6 +28,7 @@ from dmcd.runtime.backends import open_backend
 from dmcd.runtime.clock import LockstepClock
 from dmcd.runtime.recorder import read_recording
 from dmcd.schema import Config
+from dmcd.server import protocol
 from dmcd.server.daemon import Daemon
 from dmcd.server.protocol import Encoded, Request, RpcError
 from dmcd.sim import SimulatedCart
@@ -344,7 +345,21 @@ def test_a_drive_reboot_mid_run_is_a_fault_and_reset_sets_it_up_again(harness: H
     h.recording("rebooted")
     h.cycles(3)
     assert h.torques_nm() == [0.0, 0.0]
+    assert h.status()["homed"]
     recover(h)  # its PDO mapping and heartbeat set-up are gone: set up again over SDO
+    # its encoder restarted from 0: the coordinate is lost until the operator declares it
+    assert h.status()["homed"] is False
+    with pytest.raises(RpcError, match="not homed") as refused:
+        h.call("move", position=0.0)
+    assert refused.value.code == protocol.NOT_HOMED
+    with pytest.raises(RpcError, match="not homed"):
+        h.call("track", signal="position", function="sine",
+               params={"amplitude": 1e-3, "frequency": 0.5})  # fmt: skip
+    h.call("stop")  # stopping needs no coordinate
+    assert h.call("set_position", position=0.01) == {"position": 0.01, "homed": True}
+    assert h.status()["homed"] is True
+    assert h.call("move", position=0.012)["to"] == 0.012
+    h.until(lambda: h.status()["settled"], 3000)
 
 
 def test_tpdos_delayed_past_the_deadline_are_late_never_fresh(harness: Harness) -> None:
@@ -457,3 +472,30 @@ def test_a_crashing_command_server_leaves_the_cycle_and_the_recorder_running(
     faulted(h, "emcy")
     h.recording("EMCY 0x2310")
     recover(h)
+
+
+def test_a_real_cart_starts_not_homed_and_moves_after_set_position(tmp_path: Path) -> None:
+    """config/cart.yaml's homed_at_start: false (incremental encoders start from 0 where
+    the cart stands): enabled and holding, but no move until set_position."""
+    h = Harness(tmp_path, ["daemon.homed_at_start=false"])
+    try:
+        h.cycles(300)
+        status = h.status()
+        assert status["state"] == "holding" and status["homed"] is False
+        with pytest.raises(RpcError, match="set_position at your reference mark"):
+            h.call("move", position=0.001)
+        h.call("set_position", position=0.25)
+        h.cycles(5)
+        assert abs(h.status()["position"] - 0.25) < 1e-6
+        assert h.call("move", position=0.251)["to"] == 0.251
+        h.until(lambda: h.status()["settled"], 3000)
+    finally:
+        h.close()
+
+
+def test_the_shipped_cart_config_starts_not_homed() -> None:
+    from dmcd.config import load_yaml
+
+    cart = Path(__file__).resolve().parents[1] / "config" / "cart.yaml"
+    assert load_yaml(Config, cart).daemon.homed_at_start is False
+    assert Config().daemon.homed_at_start is True  # the embedded simulator knows

@@ -714,7 +714,8 @@ def test_error_codes_table() -> None:
         -32005,
         -32006,
     )
-    assert len(P.ERROR_CODES) == 11
+    assert P.NOT_HOMED == -32007 and P.ERROR_CODES[P.NOT_HOMED] == "not homed"
+    assert len(P.ERROR_CODES) == 12
     err = RpcError(P.BUSY, "busy")
     err.add_note("notes must work: pytest and hypothesis add them")
     assert str(err) == "busy (-32002)" and isinstance(err, DmcdError)

@@ -99,6 +99,7 @@ class Daemon:
         self.track_end_s = math.inf
         self.stop_reason: str | None = None
         self.exit_stop_planned = False
+        self.homed = config.daemon.homed_at_start  # the coordinate is known (set_position)
         self.status_k = -1
         self.server_errors = 0
         self.telemetry_clock_ns = time.monotonic_ns  # its pacing and budget (tests: a fake)
@@ -458,8 +459,18 @@ class Daemon:
                 cause = f"node {', '.join(nodes)} in CiA 402 FAULT (send reset)"
         return cause
 
+    def _require_homed(self) -> None:
+        if not self.homed:
+            raise RpcError(
+                protocol.NOT_HOMED,
+                "the position is not homed (the incremental encoders started from 0 where "
+                "the cart stood, or a drive rebooted): set_position at your reference mark "
+                "first, so that the soft limits mean something",
+            )
+
     def _rpc_move(self, p: dict[str, Any]) -> Any:
         self._require_enabled()
+        self._require_homed()
         if self.moving:
             raise RpcError(
                 protocol.BUSY, "a move is running; wait for it (retargeting comes later)"
@@ -489,6 +500,7 @@ class Daemon:
 
     def _rpc_track(self, p: dict[str, Any]) -> Any:
         self._require_enabled()
+        self._require_homed()
         if self.moving:
             raise RpcError(protocol.BUSY, f"a {self.motion} is running; stop it first")
         d = self.config.daemon
@@ -567,6 +579,7 @@ class Daemon:
         notes = []
         for d in bus.drives:
             if d.rebooted:
+                self.homed = False  # moves wait for set_position
                 notes.append(f"node {d.node_id} rebooted: its encoder restarted from 0, so "
                              "the position is not homed: set_position at your mark")  # fmt: skip
         log.warning("resetting communication and setting the drives up again",
@@ -597,7 +610,8 @@ class Daemon:
         loop.initialised = False  # the observer restarts at the new coordinate
         loop.hold(p["position"])
         loop.cascade.reset()
-        return {"position": p["position"]}
+        self.homed = True
+        return {"position": p["position"], "homed": True}
 
     def _fault_meta(self, trigger: str) -> dict[str, object]:
         loop, report = self.loop, self.runner.report
@@ -682,6 +696,7 @@ class Daemon:
             "motion": self.motion,
             "stop_reason": self.stop_reason,
             "settled": self.settled_since is not None,
+            "homed": self.homed,
             "fault": self._fault(),
             "fault_detail": self.runner.report.as_dict() if self.runner.report else None,
             "true_position": cart.x_m if cart is not None else None,  # simulated only

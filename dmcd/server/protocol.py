@@ -35,6 +35,7 @@ Error codes (the ``error.code`` of a response; :data:`ERROR_CODES`)::
     -32004 NOT_ENABLED       the drives are disabled: ``enable`` first
     -32005 TIMEOUT           ``wait`` timed out before the condition held
     -32006 OVERLOADED        the command queue is full: retry later
+    -32007 NOT_HOMED         the coordinate is unknown: ``set_position`` at the mark first
 
 Every ``INVALID_PARAMS`` message names the field and what it must be, e.g.
 ``params.vmax must be a number in (0, 1e6] m/s, got -1``, and its ``data`` is
@@ -76,6 +77,7 @@ FAULTED: Final = -32003
 NOT_ENABLED: Final = -32004
 TIMEOUT: Final = -32005
 OVERLOADED: Final = -32006
+NOT_HOMED: Final = -32007
 
 ERROR_CODES: Mapping[int, str] = MappingProxyType(
     {
@@ -90,6 +92,7 @@ ERROR_CODES: Mapping[int, str] = MappingProxyType(
         NOT_ENABLED: "not enabled",
         TIMEOUT: "timeout",
         OVERLOADED: "overloaded",
+        NOT_HOMED: "not homed",
     }
 )
 """Every error code dmcd answers with, and its name."""
