@@ -20,12 +20,20 @@ the connection closed; a line left unfinished for ``line_timeout_s`` is answered
 error, then the connection closed; a client that shuts down its sending side (EOF) still
 gets the answers to what it sent, then is closed. A closing connection whose peer does not
 take its last answers is closed after ``linger_s`` anyway.
+
+Eviction: when :data:`MAX_CLIENTS` are connected, a new connection takes the place of the
+one idle longest, if that one has been silent (no bytes from it) for ``idle_evict_s`` and
+holds nothing: no subscription, no request queued, being answered or deferred (a ``wait``),
+no unfinished line, no pending output. It gets an OVERLOADED notice and is closed. So idle
+connections (a leaky client library, a local process holding them on purpose) cannot lock
+the operators out; only when none qualifies is the new connection refused (OVERLOADED).
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
+import math
 import os
 import selectors
 import socket
@@ -67,6 +75,11 @@ LINE_TIMEOUT_S = 5.0
 """A request line begun but not finished (no newline) for this long ends the connection."""
 LINGER_S = 2.0
 """A closing connection whose peer does not take its last answers is closed after this."""
+IDLE_EVICT_S = 10.0
+"""When full, a connection silent this long (and holding nothing) makes room for a new one:
+long enough for an operator's pause between requests on an open connection."""
+_RESPONSE_HEAD = b'{"jsonrpc":"2.0","id":'
+"""How every response line ``protocol`` encodes begins (notifications have no id)."""
 
 Dispatch = Callable[["Client", Request], Any]
 """Answers one request: a result, or raises RpcError; DEFERRED means "answered later"."""
@@ -105,8 +118,19 @@ class Client:
     deferred: int = 0
     """Times its next turn was put off as too costly for the time left."""
     closing_since_ns: int = 0
+    last_recv_ns: int = 0
+    """When bytes last came from it (or it connected): how long it has been idle."""
+    awaiting: int = 0
+    """Requests answered DEFERRED whose answers have not been sent yet (a ``wait``)."""
 
     def send(self, line: bytes) -> None:
+        """Queue a line for it from outside a turn: a deferred answer, telemetry."""
+        if self.awaiting and line.startswith(_RESPONSE_HEAD):
+            self.awaiting -= 1  # a response sent outside of a turn answers a deferred request
+        self.put(line)
+
+    def put(self, line: bytes) -> None:
+        """Queue a line for it (the server's own answers)."""
         if self.overflowed:
             return
         if len(self.out) + len(line) > MAX_OUTPUT_BYTES:
@@ -140,11 +164,17 @@ class SocketServer:
         *,
         line_timeout_s: float = LINE_TIMEOUT_S,
         linger_s: float = LINGER_S,
+        idle_evict_s: float = IDLE_EVICT_S,
     ) -> None:
+        if not 0 < idle_evict_s < math.inf:  # NaN too
+            raise ValueError(
+                f"idle_evict_s must be a positive number of seconds, not {idle_evict_s!r}"
+            )
         self.path = path
         self.dispatch = dispatch
         self.line_timeout_ns = int(line_timeout_s * 1e9)
         self.linger_ns = int(linger_s * 1e9)
+        self.idle_evict_ns = int(idle_evict_s * 1e9)
         with contextlib.suppress(FileNotFoundError):
             if os.path.exists(path) and not _is_socket(path):
                 raise OSError(errno.EEXIST, f"{path} exists and is not a socket")
@@ -165,6 +195,8 @@ class SocketServer:
         """Calls in a row that came past their deadline."""
         self.requests = 0
         self.refused = 0
+        self.evicted = 0
+        """Idle connections closed to make room for a new one."""
         self.timed_out = 0
         self.dropped = 0
 
@@ -189,6 +221,8 @@ class SocketServer:
                 self._accept(deadline_ns)
             else:
                 client: Client = key.data
+                if client.closed:  # evicted by an accept earlier in this loop
+                    continue
                 if not client.queue and client.batch is None and not client.closing:
                     self._read(client)
         self._work(deadline_ns, force)
@@ -199,6 +233,7 @@ class SocketServer:
     # -- accepting and reading ------------------------------------------------------------
 
     def _accept(self, deadline_ns: int) -> None:
+        evictable = True  # until a scan finds none: none qualifies later in this call either
         for _ in range(MAX_ACCEPTS):
             try:
                 sock, _ = self.listener.accept()
@@ -206,6 +241,9 @@ class SocketServer:
                 return
             except OSError:  # EMFILE, ECONNABORTED...: try again next cycle, never fatal
                 return
+            now_ns = time.monotonic_ns()
+            if len(self.clients) >= MAX_CLIENTS and evictable:
+                evictable = self._evict_idle(now_ns)
             if len(self.clients) >= MAX_CLIENTS:
                 self.refused += 1
                 sock.setblocking(False)
@@ -216,11 +254,52 @@ class SocketServer:
                 sock.close()
             else:
                 sock.setblocking(False)
-                client = Client(sock)
+                client = Client(sock, last_recv_ns=now_ns)
                 self.clients.append(client)
                 self.selector.register(sock, selectors.EVENT_READ, client)
             if time.monotonic_ns() > deadline_ns:
                 return
+
+    def _evict_idle(self, now_ns: int) -> bool:
+        """Close the connection idle longest if it qualifies (see the module's docstring),
+        to make room for a new one: one pass over the clients, no allocation. False when
+        none qualifies: the rest of this call's newcomers are refused without a pass."""
+        victim: Client | None = None
+        oldest_ns = now_ns - self.idle_evict_ns + 1  # silent for idle_evict_ns at least
+        for client in self.clients:
+            if (
+                client.last_recv_ns < oldest_ns
+                and client.subscription is None
+                and not client.closing  # it is closed anyway once its answers are out
+                and client.batch is None
+                and not client.queue
+                and not client.out
+                and not client.awaiting
+                and client.lines.pending_bytes == 0
+            ):
+                victim = client
+                oldest_ns = client.last_recv_ns
+        if victim is None:
+            return False
+        try:
+            # bytes may have come since select (not read yet this cycle): then it is not idle
+            peeked = victim.sock.recv(1, socket.MSG_PEEK)
+        except (BlockingIOError, InterruptedError):
+            peeked = b""  # nothing: idle indeed
+        except OSError:
+            peeked = b""  # broken: closing it is all that is left
+        if peeked:
+            victim.last_recv_ns = now_ns  # it is read this cycle or the next: refuse this one
+            return True
+        idle_ns = now_ns - victim.last_recv_ns
+        with contextlib.suppress(OSError):  # best effort: its socket buffer may be full
+            victim.sock.send(protocol.error_response(None, RpcError(
+                protocol.OVERLOADED,
+                f"closed after {idle_ns / 1e9:.1f} s idle to make room for a new client",
+            )))  # fmt: skip
+        self.evicted += 1
+        self.close_client(victim)
+        return True
 
     def _read(self, client: Client) -> None:
         try:
@@ -239,11 +318,13 @@ class SocketServer:
             if not client.has_work:
                 client.close_soon()
             return
+        now_ns = time.monotonic_ns()
+        client.last_recv_ns = now_ns
         lines = client.lines.feed(data)
         if client.lines.pending_bytes == 0:
             client.line_started_ns = 0
         elif lines or not client.line_started_ns:
-            client.line_started_ns = time.monotonic_ns()
+            client.line_started_ns = now_ns
         if lines:
             client.queue.extend(lines)
             self.ready.append(client)
@@ -302,20 +383,20 @@ class SocketServer:
         if batch is None:
             line = client.queue.popleft()
             if isinstance(line, LineTooLong):
-                client.send(line.response().to_bytes())
+                client.put(line.response().to_bytes())
                 client.close_soon()  # an oversized line: answer and disconnect
                 return
             parsed = protocol.parse_line(line)
             if not isinstance(parsed, list):
                 answer = self._answer(client, parsed)
                 if answer:
-                    client.send(answer)
+                    client.put(answer)
                 return
             batch = client.batch = _Batch(deque(parsed))
         batch.answers.append(self._answer(client, batch.items.popleft()))
         if not batch.items:
             client.batch = None
-            client.send(protocol.batch_response(batch.answers))
+            client.put(protocol.batch_response(batch.answers))
 
     def _answer(self, client: Client, item: Request | ErrorResponse) -> bytes:
         """The response line to one request (b"" for none: a notification, a deferral)."""
@@ -332,7 +413,11 @@ class SocketServer:
             return protocol.error_response(
                 item.id, RpcError(protocol.INTERNAL_ERROR, f"internal error: {exc!r}")
             )
-        if result is DEFERRED or item.is_notification:
+        if result is DEFERRED:
+            if not item.is_notification:
+                client.awaiting += 1  # answered later (client.send): not idle meanwhile
+            return b""
+        if item.is_notification:
             return b""
         try:
             return protocol.response(item.id, result)
@@ -355,7 +440,7 @@ class SocketServer:
             and now_ns - client.line_started_ns > self.line_timeout_ns
         ):
             self.timed_out += 1
-            client.send(protocol.error_response(None, RpcError(
+            client.put(protocol.error_response(None, RpcError(
                 protocol.INVALID_REQUEST,
                 f"request line unfinished (no newline) for {self.line_timeout_ns / 1e9:g} s",
             )))  # fmt: skip
