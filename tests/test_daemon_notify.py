@@ -245,7 +245,8 @@ run faulted on overruns), which at 0.2 s would withhold a ping; 1 s rides that o
 
 def test_watchdog_pings_every_half_interval_while_healthy(start: Start) -> None:
     # the overrun fault (100 skipped in 1000 cycles) is tested in test_supervisor and
-    # test_faults; here a VM stall of up to half a second must not end the healthy run
+    # test_faults; here a VM stall must not end the healthy run (up to ~0.25 s: beyond
+    # that half a ping interval is skipped and the ping rightly withheld)
     service = start("--set", "supervisor.overrun_skipped=500", watchdog_usec=PACING_USEC)
     ready = service.wait_ready()
     assert _call(service, "move", position=0.002)["to"] == 0.002  # a busy cycle: still healthy

@@ -345,7 +345,9 @@ def test_a_drive_reboot_mid_run_is_a_fault_and_reset_sets_it_up_again(harness: H
     h.recording("rebooted")
     h.cycles(3)
     assert h.torques_nm() == [0.0, 0.0]
-    assert h.status()["homed"]
+    assert h.status()["homed"] is False  # from the boot-up frame on, not only after reset
+    with pytest.raises(RpcError, match="reset first"):
+        h.call("set_position", position=0.0)  # against counts that cannot be trusted yet
     recover(h)  # its PDO mapping and heartbeat set-up are gone: set up again over SDO
     # its encoder restarted from 0: the coordinate is lost until the operator declares it
     assert h.status()["homed"] is False
@@ -419,6 +421,51 @@ def test_reset_and_enable_in_one_breath_hold_where_the_cart_is(harness: Harness)
     status = h.status()
     assert status["state"] == "holding" and abs(status["target"] - where) < 1e-4, status
     assert abs(h.sim.cart.x_m - where) < 1e-4
+
+
+def test_set_position_right_after_a_reboot_and_reset_declares_the_fresh_counts(
+    harness: Harness,
+) -> None:
+    """reset, set_position, enable in one breath: the declared coordinate applies to the
+    first counts measured after the reset (the rebooted encoder's), not the stale ones."""
+    h = harness
+    moving(h)
+    h.sim.drives[1].reboot()  # its encoder restarts from 0: the old counts are 3 cm off
+    h.until(lambda: h.status()["state"] == "faulted", 3)
+    h.cycles(20)
+    h.call("reset")
+    assert h.call("set_position", position=0.01)["homed"] is True
+    h.call("enable")
+    h.until(lambda: h.status()["state"] == "holding", 300)
+    h.cycles(300)
+    status = h.status()
+    moved = h.sim.cart.x_m - status["true_position"]  # 0: the same simulated cart
+    assert moved == 0.0 and abs(status["position"] - 0.01) < 1e-4, status
+    assert status["homed"] is True and abs(status["target"] - 0.01) < 1e-4
+    before = h.sim.cart.x_m
+    h.call("move", position=0.012)
+    h.until(lambda: h.status()["settled"], 3000)
+    assert abs((h.sim.cart.x_m - before) - 0.002) < 2e-5  # 2 mm on the cart, as declared
+
+
+def test_a_reboot_hidden_by_a_bus_off_still_loses_the_homing(harness: Harness) -> None:
+    """A drive that reboots while the bus is off sends its boot-up frame into the void:
+    after any set-up again, the encoders' continuity is not proven, so not homed."""
+    h = harness
+    moving(h)
+    h.sim.bus_off()
+    h.until(lambda: h.status()["state"] == "faulted", 3)
+    h.sim.drives[1].reboot()
+    h.cycles(50)
+    h.sim.bus_on()
+    result = h.call("reset")
+    assert any("not homed" in note for note in result["notes"]), result
+    h.cycles(50)
+    h.call("enable")
+    h.until(lambda: h.status()["state"] == "holding", 300)
+    assert h.status()["homed"] is False
+    with pytest.raises(RpcError, match="not homed"):
+        h.call("move", position=0.09)
 
 
 def test_reset_without_a_fault_does_nothing_and_not_mid_quick_stop(harness: Harness) -> None:

@@ -90,11 +90,13 @@ def test_the_budget_defers_subscribers_in_turn_and_starves_none(harness: Harness
     clock = FakeClock(30_000)
     h.daemon.telemetry_clock_ns = clock
     served_in: list[int] = []
+    deferred = 0  # what the daemon must have counted: each cycle, the due ones left over
     for _cycle in range(40):
         before = [len(c.out) for c in clients]
         h.daemon._telemetry()
         now = [len(c.out) > b for b, c in zip(before, clients, strict=True)]
         served_in.append(sum(now))
+        deferred += sum(not c.out for c in clients)
         if all(len(c.out) for c in clients):
             break
     else:
@@ -103,9 +105,23 @@ def test_the_budget_defers_subscribers_in_turn_and_starves_none(harness: Harness
     assert max(served_in) <= budget_lines + 1, served_in  # bounded work per cycle
     assert min(served_in) >= 1, served_in  # progress every cycle
     assert len(served_in) <= -(-64 // min(served_in)), served_in
-    assert h.daemon.telemetry_deferred == len(served_in) - 1
+    assert h.daemon.telemetry_deferred == deferred > 0
     assert all(len(lines(c)) == 1 for c in clients)  # each once: none twice before the rest
     assert h.status()["server"]["telemetry_deferred"] == h.daemon.telemetry_deferred
+
+
+def test_past_the_budget_a_line_already_encoded_is_still_sent(harness: Harness) -> None:
+    """Over budget, only subscribers needing a new encoding wait; one sharing a line that
+    this cycle already encoded gets it now."""
+    h = harness
+    a, b, c = subscribe(h, [("x",), ("v",), ("x",)], 1000.0)
+    h.daemon.telemetry_clock_ns = FakeClock(10 * daemon_module.TELEMETRY_BUDGET_NS)
+    h.daemon._telemetry()
+    assert bool(a.out) and not b.out and bool(c.out)
+    assert bytes(a.out) == bytes(c.out)
+    assert h.daemon.telemetry_deferred == 1
+    h.daemon._telemetry()  # b first now; a and c are not due yet
+    assert bool(b.out) and len(lines(a)) == len(lines(c)) == 1
 
 
 def test_a_slow_budget_still_sends_one_line_per_cycle(harness: Harness) -> None:

@@ -114,6 +114,7 @@ class ControlLoop:
         self.force_n = self.u_nm = self.tau_a_nm = self.tau_b_nm = self.preload_nm = 0.0
         self.initialised = False
         self.offset_m = 0.0  # set_position: the coordinate the encoders' zero stands for
+        self.declared_m: float | None = None  # set_position, applied at the next measurement
 
     # -- commands (between cycles) ---------------------------------------------------------
 
@@ -121,13 +122,20 @@ class ControlLoop:
         """Fresh controller state (after a fault: nothing of it, NaN included, survives):
         observer, PIDs, split and histories rebuilt; the coordinate (``offset_m``) kept.
         The next step re-initialises the observer and holds where the cart is."""
-        offset, x, x_hat = self.offset_m, self.x_meas, self.x_hat
+        offset, x, x_hat, declared = self.offset_m, self.x_meas, self.x_hat, self.declared_m
         split, observer = self._configs
         self.__init__(  # type: ignore[misc]
             self.config, split, observer, self.mech, self.period_s, self.torque_delay_cycles
         )
         self.offset_m = offset
         self.x_meas, self.x_hat = x, x_hat  # the last measurement stays what it was
+        self.declared_m = declared
+
+    def declare(self, x_m: float) -> None:
+        """set_position: the cart stands at ``x_m``. Applied to the next measurement's counts
+        (not to ``x_meas``, which may be stale after a fault or a reset), then held there."""
+        self.declared_m = x_m
+        self.hold(x_m)
 
     def hold(self, x_m: float) -> None:
         """Hold ``x_m`` (constant reference, its own target)."""
@@ -167,7 +175,12 @@ class ControlLoop:
             deflection = 0.0
         else:
             # a count stands for the interval [c, c+1): its centre is the unbiased position
-            x = (counts_a + counts_b + 1) * self.half_mpc + self.offset_m
+            raw = (counts_a + counts_b + 1) * self.half_mpc
+            if self.declared_m is not None:  # set_position: these counts are at that place
+                self.offset_m = self.declared_m - raw
+                self.declared_m = None
+                self.initialised = False  # the observer restarts at the new coordinate
+            x = raw + self.offset_m
             deflection = self.compliance
         if not self.initialised:
             self.observer.reset(x)

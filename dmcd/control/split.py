@@ -26,7 +26,7 @@ from typing import Literal
 from dmcd.errors import ConfigError
 
 SplitForm = Literal["cosine", "linear", "constant"]
-FORMS: tuple[str, ...] = ("cosine", "linear", "constant")
+FORMS: tuple[SplitForm, ...] = ("cosine", "linear", "constant")
 SplitReference = Literal["target", "trajectory"]
 REFERENCES: tuple[str, ...] = ("target", "trajectory")
 DERIVATIVE_ORDERS: tuple[int, ...] = (0, 1, 2)

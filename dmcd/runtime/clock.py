@@ -294,7 +294,7 @@ def _bin(x: int) -> int:
     """The histogram bin of ``x`` ns (negative: bin 0; 10 ms and beyond: power-of-2 bins)."""
     if x < LINEAR_NS:
         return x // BIN_NS if x > 0 else 0
-    return _LINEAR_BINS + x.bit_length() - _LOG_BASE
+    return _LINEAR_BINS + int(x).bit_length() - _LOG_BASE  # int(): a numpy integer too
 
 
 def _bin_value(b: int) -> float:
@@ -344,21 +344,25 @@ class CycleStats:
         self.skipped = 0  # deadlines skipped in all
         self.worst_jitter_ns = 0
         self.worst_compute_ns = 0
-        # numpy imports parts of itself on first use: do it now, at start-up (before the
-        # GC is frozen), not in the first ``status`` between two cycles.
-        self.summary()
+        # numpy's first cumsum/searchsorted/max cost ~0.5 ms more than the next: do them now,
+        # at start-up (before the GC is frozen), not in the first ``status`` between cycles
+        warm = np.frombuffer(self._jitter_hist, dtype=np.int64)[:4]
+        _quantiles(np.cumsum(warm + 1), 4, 0, 1)
+        int(warm.max()), int(warm.min())
 
     def record(self, jitter_ns: int, compute_ns: int, skipped: int) -> None:
         """One cycle: its start jitter, the time it computed, the deadlines skipped before it."""
         i = self._i
         jh, ch = self._jitter_hist, self._compute_hist
-        if self.cycles >= self.size:  # the ring is full: the entry overwritten leaves
-            jh[_bin(self._jitter[i])] -= 1
-            ch[_bin(self._compute[i])] -= 1
-        jh[_bin(jitter_ns)] += 1
-        ch[_bin(compute_ns)] += 1
+        old_j, old_c = self._jitter[i], self._compute[i]
+        # the ring's checked stores first: a value it refuses leaves the histograms alone
         self._jitter[i] = jitter_ns
         self._compute[i] = compute_ns
+        if self.cycles >= self.size:  # the ring is full: the entry overwritten leaves
+            jh[_bin(old_j)] -= 1
+            ch[_bin(old_c)] -= 1
+        jh[_bin(jitter_ns)] += 1
+        ch[_bin(compute_ns)] += 1
         i += 1
         self._i = 0 if i == self.size else i
         self.cycles += 1
@@ -400,10 +404,10 @@ class CycleStats:
         """Counters, and p50/p99/p99.9/max of jitter and compute time (ns) over the ring.
 
         Percentiles interpolate between ranks as numpy's default does, with each ranked
-        value read as its bin's centre: within :data:`BIN_NS` of numpy's below 10 ms, and
-        never beyond the ring's max. ``*_max_ns`` is exact, over the ring; ``*_worst_ns``
-        over every cycle since the start. ``missed_ratio`` = deadlines skipped / deadlines
-        due. With nothing recorded the percentiles are 0.
+        value read as its bin's centre: within :data:`BIN_NS` of numpy's for values in
+        [0, 10 ms), and never outside the ring's min and max. ``*_max_ns`` is exact, over
+        the ring; ``*_worst_ns`` over every cycle since the start. ``missed_ratio`` =
+        deadlines skipped / deadlines due. With nothing recorded the percentiles are 0.
         """
         n = self.window()
         out: dict[str, float | int] = {
@@ -418,9 +422,11 @@ class CycleStats:
             ("compute", self._compute, self._compute_hist, self.worst_compute_ns),
         ):
             if n:
-                top = int(np.frombuffer(ring, dtype=np.int64)[:n].max())
+                held = np.frombuffer(ring, dtype=np.int64)[:n]
+                top, bottom = int(held.max()), int(held.min())
                 cum = np.cumsum(np.frombuffer(hist, dtype=np.int64))
-                for key, value in zip(_QUANTILE_KEYS, _quantiles(cum, n, top), strict=True):
+                quantiles = _quantiles(cum, n, bottom, top)
+                for key, value in zip(_QUANTILE_KEYS, quantiles, strict=True):
                     out[f"{name}_{key}_ns"] = value
                 out[f"{name}_max_ns"] = top
             else:
@@ -431,13 +437,14 @@ class CycleStats:
         return out
 
 
-def _quantiles(cum: npt.NDArray[np.int64], n: int, top: int) -> list[float]:
-    """The percentiles :data:`_QUANTILES` of ``n`` values, from their cumulative histogram."""
+def _quantiles(cum: npt.NDArray[np.int64], n: int, bottom: int, top: int) -> list[float]:
+    """The percentiles :data:`_QUANTILES` of ``n`` values in [bottom, top], from their
+    cumulative histogram (negative values share bin 0: the min bounds what it stands for)."""
     # numpy's "linear" method: between the values of ranks floor(h) and ceil(h)
     hs = [(n - 1) * q / 100.0 for q in _QUANTILES]
     ranks = [r for h in hs for r in (int(h), min(int(h) + 1, n - 1))]
     bins = np.searchsorted(cum, ranks, side="right").tolist()
-    values = [min(_bin_value(b), top) for b in bins]
+    values = [min(max(_bin_value(b), bottom), top) for b in bins]
     return [
         lo + (h - int(h)) * (hi - lo)
         for h, lo, hi in zip(hs, values[0::2], values[1::2], strict=True)

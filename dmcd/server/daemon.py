@@ -104,7 +104,7 @@ class Daemon:
         self.server_errors = 0
         self.telemetry_clock_ns = time.monotonic_ns  # its pacing and budget (tests: a fake)
         self.telemetry_from = 0  # the subscriber served first in the next cycle
-        self.telemetry_deferred = 0  # notifications put off to a later cycle by the budget
+        self.telemetry_deferred = 0  # notifications the budget put off by a cycle (or more)
         self.status_cache: dict[str, Any] = {}
         self.status_json: protocol.Encoded | None = None
         self.status_json_of: dict[str, Any] | None = None
@@ -299,25 +299,28 @@ class Daemon:
         now = clock_ns()
         lines: dict[tuple[str, ...], bytes] = {}
         values: dict[str, Any] | None = None
+        resume = -1  # the first subscriber put off: first in the next cycle
         for i in range(n):
-            client = clients[(first + i) % n]
+            index = (first + i) % n
+            client = clients[index]
             sub = client.subscription
             if sub is None or now < client.next_notify_ns:
                 continue
             fields = sub["fields"]
             line = lines.get(fields)
-            if line is None:
-                if lines and clock_ns() - now > TELEMETRY_BUDGET_NS:
-                    self.telemetry_from = (first + i) % n  # first in the next cycle
+            if line is None:  # a line already encoded is still sent past the budget
+                if resume >= 0 or (lines and clock_ns() - now > TELEMETRY_BUDGET_NS):
+                    if resume < 0:
+                        resume = index
                     self.telemetry_deferred += 1
-                    return
+                    continue
                 if values is None:
                     values = self._values()
                 line = protocol.notification("telemetry", {f: values[f] for f in fields})
                 lines[fields] = line
             client.next_notify_ns = now + int(1e9 / sub["rate_hz"])
             client.send(line)
-        self.telemetry_from = first
+        self.telemetry_from = resume if resume >= 0 else first
 
     def step(self, timing: CycleTiming, service_until_ns: int) -> float:
         """One cycle at ``timing``, then the work between cycles: the socket is served
@@ -459,8 +462,14 @@ class Daemon:
                 cause = f"node {', '.join(nodes)} in CiA 402 FAULT (send reset)"
         return cause
 
+    def _homed(self) -> bool:
+        """The coordinate is known: declared (or known at start) and not lost since. A drive
+        that rebooted, or a set-up in doubt, may have restarted its encoder from 0."""
+        bus = self.bus
+        return self.homed and not bus.needs_setup and not any(d.rebooted for d in bus.drives)
+
     def _require_homed(self) -> None:
-        if not self.homed:
+        if not self._homed():
             raise RpcError(
                 protocol.NOT_HOMED,
                 "the position is not homed (the incremental encoders started from 0 where "
@@ -577,11 +586,16 @@ class Daemon:
     def _resetup(self) -> list[str]:
         bus, cfg = self.bus, self.config
         notes = []
+        # the encoders' continuity is not proven (a reboot's boot-up frame can be lost on a
+        # dead bus): moves wait for set_position
+        self.homed = False
         for d in bus.drives:
             if d.rebooted:
-                self.homed = False  # moves wait for set_position
                 notes.append(f"node {d.node_id} rebooted: its encoder restarted from 0, so "
                              "the position is not homed: set_position at your mark")  # fmt: skip
+        if not notes:
+            notes.append("the drives were set up again and their encoders may have "
+                         "restarted: not homed: set_position at your mark")  # fmt: skip
         log.warning("resetting communication and setting the drives up again",
                     nodes=[d.node_id for d in bus.drives])  # fmt: skip
         raw = bus.bus
@@ -605,10 +619,12 @@ class Daemon:
     def _rpc_set_position(self, p: dict[str, Any]) -> Any:
         if self.moving:
             raise RpcError(protocol.BUSY, "set_position while moving")
+        if self.runner.report is not None or self.bus.fault is not None or self.bus.needs_setup:
+            cause = self._fault() or "the drives' set-up is in doubt"
+            raise RpcError(protocol.FAULTED, f"faulted: {cause}; reset first, then "
+                           "set_position against a measurement that can be trusted")  # fmt: skip
         loop = self.loop
-        loop.offset_m += p["position"] - loop.x_meas
-        loop.initialised = False  # the observer restarts at the new coordinate
-        loop.hold(p["position"])
+        loop.declare(p["position"])  # to the next fresh counts: x_meas may be stale
         loop.cascade.reset()
         self.homed = True
         return {"position": p["position"], "homed": True}
@@ -696,7 +712,7 @@ class Daemon:
             "motion": self.motion,
             "stop_reason": self.stop_reason,
             "settled": self.settled_since is not None,
-            "homed": self.homed,
+            "homed": self._homed(),
             "fault": self._fault(),
             "fault_detail": self.runner.report.as_dict() if self.runner.report else None,
             "true_position": cart.x_m if cart is not None else None,  # simulated only
