@@ -309,7 +309,7 @@ def profile(requests_per_s: float) -> dict[str, float]:
             def each(fn: Any, n: int = 2000) -> float:
                 return min(timeit.repeat(fn, number=n, repeat=5)) / n * 1e6
 
-            result = daemon.dispatch(None, request)  # type: ignore[arg-type]
+            result = daemon._status()  # the dict: dispatch answers it encoded (Encoded)
             build = getattr(daemon, "_build_status", daemon._status)  # once per cycle
             encoded = protocol.Encoded.of(result)
             out = {
