@@ -221,11 +221,17 @@ async def _subscriber(path: Path, fields: tuple[str, ...], rate: float, seconds:
         await writer.wait_closed()
 
 
-def subscribe(path: Path, seconds: float, subscribers: int, rate: float) -> dict[str, Any]:
-    """``subscribers`` connections at ``rate`` Hz, each a field list of its own."""
+def subscribe(
+    path: Path, seconds: float, subscribers: int, rate: float, same: bool = False
+) -> dict[str, Any]:
+    """``subscribers`` connections at ``rate`` Hz, each a field list of its own (``same``:
+    all with every field, so that they share one encoded line and cost only its sends)."""
     from dmcd.server.protocol import TELEMETRY_FIELDS
 
-    lists = list(itertools.islice(itertools.permutations(TELEMETRY_FIELDS), subscribers))
+    if same:
+        lists = [tuple(TELEMETRY_FIELDS)] * subscribers
+    else:
+        lists = list(itertools.islice(itertools.permutations(TELEMETRY_FIELDS), subscribers))
 
     async def all_of() -> list[int | BaseException]:
         return await asyncio.gather(
@@ -236,7 +242,8 @@ def subscribe(path: Path, seconds: float, subscribers: int, rate: float) -> dict
     counts = [c for c in outcomes if isinstance(c, int)]
     per_s = sorted(c / seconds for c in counts) or [0.0]
     return {
-        "subscribers": subscribers, "rate_hz": rate, "failed": len(outcomes) - len(counts),
+        "subscribers": subscribers, "rate_hz": rate, "same_fields": same,
+        "failed": len(outcomes) - len(counts),
         "notifications": sum(counts), "per_client_min_hz": per_s[0],
         "per_client_median_hz": per_s[len(per_s) // 2], "per_client_max_hz": per_s[-1],
     }  # fmt: skip
@@ -246,14 +253,19 @@ def subscribe(path: Path, seconds: float, subscribers: int, rate: float) -> dict
 
 
 def run(
-    seconds: float, clients: int, rate: float, subscribers: int = 0, sub_rate: float = 1e3
+    seconds: float,
+    clients: int,
+    rate: float,
+    subscribers: int = 0,
+    sub_rate: float = 1e3,
+    same: bool = False,
 ) -> dict[str, Any]:
     """A fresh daemon, idle (``clients`` and ``subscribers`` 0) or loaded, for ``seconds``."""
     with DaemonProcess() as daemon:
         time.sleep(WARM_UP_S)
         before = daemon.status()["cycle"]
         loaded = load(daemon.path, seconds, clients, rate) if clients else None
-        subs = subscribe(daemon.path, seconds, subscribers, sub_rate) if subscribers else None
+        subs = subscribe(daemon.path, seconds, subscribers, sub_rate, same) if subscribers else None
         if loaded is None and subs is None:
             time.sleep(seconds)
         after = daemon.status()["cycle"]
@@ -349,6 +361,11 @@ def main(argv: list[str] | None = None) -> int:
         help="a third run: this many telemetry subscribers (0: none)",
     )
     parser.add_argument("--sub-rate", type=float, default=1e3, help="their rate, Hz (1000)")
+    parser.add_argument(
+        "--same-fields",
+        action="store_true",
+        help="the subscribers all ask for every field (one shared line)",
+    )
     parser.add_argument("--no-idle", action="store_true", help="skip the idle run")
     parser.add_argument("--no-profile", action="store_true", help="skip the status profile")
     parser.add_argument("--json", action="store_true")
@@ -356,7 +373,9 @@ def main(argv: list[str] | None = None) -> int:
     results = [] if args.no_idle else [run(args.seconds, 0, args.rate)]
     results.append(run(args.seconds, args.clients, args.rate))
     if args.subscribers:
-        results.append(run(args.seconds, 0, args.rate, args.subscribers, args.sub_rate))
+        results.append(
+            run(args.seconds, 0, args.rate, args.subscribers, args.sub_rate, args.same_fields)
+        )
     loaded = next(r for r in results if "load" in r)
     prof = None if args.no_profile else profile(args.clients * args.rate)
     if args.json:
@@ -403,8 +422,9 @@ def main(argv: list[str] | None = None) -> int:
     for r in results:
         if sub := r.get("subscribe"):
             print(
-                f"\n{sub['subscribers']} subscribers at {sub['rate_hz']:g} Hz, each a field list "
-                f"of its own: {sub['notifications']} notifications in {r['seconds']:g} s, per "
+                f"\n{sub['subscribers']} subscribers at {sub['rate_hz']:g} Hz, "
+                f"{'all the same fields' if sub['same_fields'] else 'each a field list of its own'}"
+                f": {sub['notifications']} notifications in {r['seconds']:g} s, per "
                 f"client {sub['per_client_min_hz']:.0f}/{sub['per_client_median_hz']:.0f}/"
                 f"{sub['per_client_max_hz']:.0f} Hz (min/median/max), "
                 f"{sub['telemetry_deferred']} put off by the budget, {sub['failed']} failed"

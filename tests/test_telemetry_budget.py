@@ -8,9 +8,11 @@ measured by ``python bench/bench_load.py --subscribers``, not asserted here.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import socket
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -110,18 +112,22 @@ def test_the_budget_defers_subscribers_in_turn_and_starves_none(harness: Harness
     assert h.status()["server"]["telemetry_deferred"] == h.daemon.telemetry_deferred
 
 
-def test_past_the_budget_a_line_already_encoded_is_still_sent(harness: Harness) -> None:
-    """Over budget, only subscribers needing a new encoding wait; one sharing a line that
-    this cycle already encoded gets it now."""
+def test_the_budget_covers_shared_lines_too(harness: Harness) -> None:
+    """64 subscribers of one field list: one encoding, but the queueing is bounded too;
+    those past the budget get the line in the next cycle, first."""
     h = harness
-    a, b, c = subscribe(h, [("x",), ("v",), ("x",)], 1000.0)
-    h.daemon.telemetry_clock_ns = FakeClock(10 * daemon_module.TELEMETRY_BUDGET_NS)
-    h.daemon._telemetry()
-    assert bool(a.out) and not b.out and bool(c.out)
-    assert bytes(a.out) == bytes(c.out)
-    assert h.daemon.telemetry_deferred == 1
-    h.daemon._telemetry()  # b first now; a and c are not due yet
-    assert bool(b.out) and len(lines(a)) == len(lines(c)) == 1
+    clients = subscribe(h, [("x", "t")] * 64, 1.0)
+    clock = FakeClock(20_000)  # 20 µs per reading: about 5 subscribers per cycle
+    h.daemon.telemetry_clock_ns = clock
+    served_in = []
+    while not all(c.out for c in clients):
+        before = sum(bool(c.out) for c in clients)
+        h.daemon._telemetry()
+        served_in.append(sum(bool(c.out) for c in clients) - before)
+        assert len(served_in) < 40, served_in
+    assert max(served_in) <= daemon_module.TELEMETRY_BUDGET_NS // clock.step_ns + 1
+    assert len({bytes(c.out) for c in clients}) == 1  # all the same line, each once
+    assert all(len(lines(c)) == 1 for c in clients)
 
 
 def test_a_slow_budget_still_sends_one_line_per_cycle(harness: Harness) -> None:
@@ -133,3 +139,42 @@ def test_a_slow_budget_still_sends_one_line_per_cycle(harness: Harness) -> None:
     for k in range(3):
         h.daemon._telemetry()
         assert sum(bool(c.out) for c in clients) == k + 1
+
+
+def test_rates_are_paced_in_cycles_exactly(harness: Harness) -> None:
+    """1000, 300 and 100 Hz at a 1 ms cycle: every cycle, every 3.33rd, every 10th, over
+    the real cycle (flushed to the peers by the socket server), never a burst."""
+    h = harness
+    peers = []
+    for rate in (1000.0, 300.0, 100.0):
+        ours, theirs = socket.socketpair()
+        ours.setblocking(False)  # as the server's own (accepted) sockets are
+        theirs.setblocking(False)
+        client = Client(ours)
+        client.subscription = {"fields": ("t",), "rate_hz": rate}
+        h.daemon.server.clients.append(client)
+        peers.append(theirs)
+    data = [b""] * len(peers)
+    h.daemon.telemetry_clock_ns = FakeClock(0)  # the budget never bites: pacing alone
+
+    def cycle() -> None:
+        # 5 ms of spare time: every send fits (past the window, one client a call)
+        h.daemon.step(h.clock.wait_next(), time.monotonic_ns() + 5_000_000)
+        for n, peer in enumerate(peers):  # read as a client does, as it comes: unread,
+            with contextlib.suppress(BlockingIOError):  # ~280 small sends fill a pair
+                while chunk := peer.recv(1 << 16):
+                    data[n] += chunk
+
+    try:
+        cycle()  # the first notification of each: due at once
+        assert all(d.count(b"\n") == 1 for d in data), data
+        data = [b""] * len(peers)
+        for _ in range(300):
+            cycle()
+        got = [[json.loads(line)["params"]["t"] for line in d.splitlines()] for d in data]
+        assert [len(ts) for ts in got] == [300, 90, 30], [len(ts) for ts in got]
+        gaps = [sorted({round(b - a, 6) for a, b in itertools.pairwise(ts)}) for ts in got]
+        assert gaps == [[0.001], [0.003, 0.004], [0.01]], gaps
+    finally:
+        for peer in peers:
+            peer.close()

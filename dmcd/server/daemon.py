@@ -50,7 +50,7 @@ ENABLED = cia402.State.OPERATION_ENABLED
 POST_FAULT_S = 0.5
 """A fault's flight recording ends this long after it, so that it shows the reaction."""
 TELEMETRY_BUDGET_NS = 100_000
-"""Per cycle, telemetry lines are encoded for at most this long. One line per distinct
+"""Per cycle, telemetry is encoded and queued for at most this long. One line per distinct
 field list is shared by every subscriber that asked for it; subscribers beyond the budget
 stay due and are served first in the next cycle, so many clients lower their rate, never
 the cycle's."""
@@ -296,29 +296,35 @@ class Daemon:
         n = len(clients)
         first = self.telemetry_from % n
         clock_ns = self.telemetry_clock_ns
-        now = clock_ns()
+        started_ns = clock_ns()
+        k = self.runner.k  # paced in cycles: a rate of 1/(m T) is every m-th cycle exactly
         lines: dict[tuple[str, ...], bytes] = {}
         values: dict[str, Any] | None = None
         resume = -1  # the first subscriber put off: first in the next cycle
+        sent = False
         for i in range(n):
             index = (first + i) % n
             client = clients[index]
             sub = client.subscription
-            if sub is None or now < client.next_notify_ns:
+            if sub is None or k < client.next_notify_cycle:
+                continue
+            # the budget covers the sends too (a shared line still costs ~1 µs each)
+            if resume >= 0 or (sent and clock_ns() - started_ns > TELEMETRY_BUDGET_NS):
+                if resume < 0:
+                    resume = index
+                self.telemetry_deferred += 1
                 continue
             fields = sub["fields"]
             line = lines.get(fields)
-            if line is None:  # a line already encoded is still sent past the budget
-                if resume >= 0 or (lines and clock_ns() - now > TELEMETRY_BUDGET_NS):
-                    if resume < 0:
-                        resume = index
-                    self.telemetry_deferred += 1
-                    continue
+            if line is None:
                 if values is None:
                     values = self._values()
                 line = protocol.notification("telemetry", {f: values[f] for f in fields})
                 lines[fields] = line
-            client.next_notify_ns = now + int(1e9 / sub["rate_hz"])
+            sent = True
+            step = max(1.0, 1.0 / (sub["rate_hz"] * self.period))
+            due = client.next_notify_cycle + step
+            client.next_notify_cycle = due if due > k else k + step  # late: no catch-up burst
             client.send(line)
         self.telemetry_from = resume if resume >= 0 else first
 
@@ -474,7 +480,7 @@ class Daemon:
                 protocol.NOT_HOMED,
                 "the position is not homed (the incremental encoders started from 0 where "
                 "the cart stood, or a drive rebooted): set_position at your reference mark "
-                "first, so that the soft limits mean something",
+                "first (dmcctl set-position X), so that the soft limits mean something",
             )
 
     def _rpc_move(self, p: dict[str, Any]) -> Any:
@@ -660,7 +666,7 @@ class Daemon:
 
     def _rpc_subscribe(self, client: Client, p: dict[str, Any]) -> Any:
         client.subscription = {"fields": p["fields"], "rate_hz": p["rate_hz"]}
-        client.next_notify_ns = 0
+        client.next_notify_cycle = 0.0
         return {"fields": list(p["fields"]), "rate_hz": p["rate_hz"]}
 
     def _rpc_unsubscribe(self, client: Client, p: dict[str, Any]) -> Any:

@@ -75,6 +75,8 @@ LINE_TIMEOUT_S = 5.0
 """A request line begun but not finished (no newline) for this long ends the connection."""
 LINGER_S = 2.0
 """A closing connection whose peer does not take its last answers is closed after this."""
+FLUSH_MIN_NS = 60_000
+"""Each service sends for at least this long, past its deadline if need be (~15 sends)."""
 IDLE_EVICT_S = 10.0
 """When full, a connection silent this long (and holding nothing) makes room for a new one:
 long enough for an operator's pause between requests on an open connection."""
@@ -104,7 +106,8 @@ class Client:
     out: bytearray = field(default_factory=bytearray)
     closing: bool = False
     subscription: dict[str, Any] | None = None
-    next_notify_ns: int = 0
+    next_notify_cycle: float = 0.0
+    """The daemon's cycle from which its next telemetry notification is due."""
     queue: deque[bytes | LineTooLong] = field(default_factory=deque)
     """Framed lines not yet answered (read only when empty)."""
     batch: _Batch | None = None
@@ -188,6 +191,7 @@ class SocketServer:
         self.selector.register(self.listener, selectors.EVENT_READ, None)
         self.clients: list[Client] = []
         self.ready: deque[Client] = deque()
+        self.flush_from = 0  # the client whose output is sent first in the next service
         """Clients with queued work, in turn."""
         self.request_ns = REQUEST_NS
         """What a request costs here: a moving average."""
@@ -226,9 +230,32 @@ class SocketServer:
                 if not client.queue and client.batch is None and not client.closing:
                     self._read(client)
         self._work(deadline_ns, force)
+        self._flush_all(deadline_ns)
+
+    def _flush_all(self, deadline_ns: int) -> None:
+        """Send what is queued, round-robin from where the last call stopped: sends (a
+        syscall each, ~4 µs: 64 subscribers at 1 kHz would take a quarter of the cycle)
+        until ``deadline_ns`` or for :data:`FLUSH_MIN_NS`, whichever is later, so that
+        answers go out even after a full window and every client progresses; the cheap
+        checks (overflow, line timeout, linger) for every client."""
+        clients = list(self.clients)
+        n = len(clients)
+        if not n:
+            return
+        first = self.flush_from % n
         now = time.monotonic_ns()
-        for client in list(self.clients):
-            self._flush(client, now)
+        deadline_ns = max(deadline_ns, now + FLUSH_MIN_NS)
+        sent = False
+        stopped = -1  # the first client left unsent: first in the next call
+        for i in range(n):
+            index = (first + i) % n
+            client = clients[index]
+            if client.out and stopped < 0 and sent and time.monotonic_ns() > deadline_ns:
+                stopped = index
+            may_send = stopped < 0
+            sent = sent or (may_send and bool(client.out))
+            self._flush(client, now, may_send)
+        self.flush_from = stopped if stopped >= 0 else first
 
     # -- accepting and reading ------------------------------------------------------------
 
@@ -428,7 +455,7 @@ class SocketServer:
 
     # -- writing and closing --------------------------------------------------------------
 
-    def _flush(self, client: Client, now_ns: int) -> None:
+    def _flush(self, client: Client, now_ns: int, may_send: bool = True) -> None:
         if client.overflowed:
             self.dropped += 1
             self.close_client(client)
@@ -445,7 +472,7 @@ class SocketServer:
                 f"request line unfinished (no newline) for {self.line_timeout_ns / 1e9:g} s",
             )))  # fmt: skip
             client.close_soon()
-        if client.out:
+        if client.out and may_send:
             try:
                 sent = client.sock.send(client.out)
                 del client.out[:sent]
