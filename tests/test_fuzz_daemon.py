@@ -16,8 +16,10 @@ set_position, disable, quickstop, reset, enable) are only ever sent with paramet
 soft limits (-32001, no effect). The answers on each connection must be exactly the
 predicted ones (ids matched, null for unreadable ones; batches as one array line), the
 oversized line one -32600 then a disconnect; after every example each connection's
-``status`` shows the daemon holding where it started; skipped deadlines during the fuzz
-stay within noise: at most max(20, 3x) the rate of the noisier of two idle windows (while
+``status`` shows the daemon holding where it started; overruns during the fuzz (cycles
+that started past a later deadline, each counted once: one host stall of the VM skips
+tens of deadlines at a time, which made skipped deadlines a coin toss here, on old code
+as on new) stay within noise: at most max(20, 3x) the rate of the noisier of two idle windows (while
 the messages are drawn, before, and as long as the fuzz, after; status polled in both as
 often as during the fuzz), over the fuzz's length. The histogram of answers by error
 code is printed (``pytest -s``).
@@ -578,7 +580,7 @@ def test_fuzz_the_running_daemon(daemon: Daemon) -> None:
     idle_over, idle_skipped = delta(idle0, idle1)
     fuzz_over, fuzz_skipped = delta(fuzz0, fuzz1)
     after_over, after_skipped = delta(fuzz1, after1)
-    noise_rate = max(idle_skipped / idle_s, after_skipped / after_s)  # skipped per second
+    noise_rate = max(idle_over / idle_s, after_over / after_s)  # overruns per second
     allowed = max(20.0, 3.0 * noise_rate * fuzz_s)  # the noisier idle window's rate, x3
     codes = {
         (k if isinstance(k, str) else f"{k} {protocol.ERROR_CODES[k]}"): n
@@ -594,12 +596,13 @@ def test_fuzz_the_running_daemon(daemon: Daemon) -> None:
         f"holding: {stats.checks} status checks, measured position at most "
         f"{stats.worst_offset_m * 1e6:.2f} µm off the target\n"
         f"idle {idle_s:.1f} s (drawing the messages, status polled): {idle_over} overruns, "
-        f"{idle_skipped} skipped; fuzz {fuzz_s:.1f} s: {fuzz_over} overruns, "
-        f"{fuzz_skipped} skipped (allowed {allowed:.0f}); idle after, {after_s:.1f} s: "
+        f"{idle_skipped} skipped; fuzz {fuzz_s:.1f} s: {fuzz_over} overruns (allowed "
+        f"{allowed:.0f}), {fuzz_skipped} skipped; idle after, {after_s:.1f} s: "
         f"{after_over} overruns, {after_skipped} skipped"
     )
     assert stats.messages >= MESSAGES
     assert stats.kinds[protocol.INTERNAL_ERROR] == 0
-    assert fuzz_skipped <= allowed, (
-        f"{fuzz_skipped} skipped fuzzing; idle {idle_skipped} before, {after_skipped} after"
+    assert fuzz_over <= allowed, (
+        f"{fuzz_over} overruns fuzzing; idle {idle_over} before, {after_over} after "
+        f"(skipped deadlines: {idle_skipped}, {fuzz_skipped}, {after_skipped})"
     )

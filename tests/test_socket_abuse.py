@@ -169,9 +169,13 @@ def running_daemon(tmp: Path) -> Iterator[Daemon]:
     state = tmp / "state"  # flight recordings (dump, faults) stay in the test's directory
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "STATE_DIRECTORY": str(state),
            "XDG_STATE_HOME": str(state)}  # fmt: skip
+    # the overrun fault (100 deadlines skipped within 1000 cycles) is tested in
+    # test_supervisor and test_faults; here a 0.1 s stall of CI's VM must not end the hold
+    # these tests check (a clean CI run faulted mid-fuzz)
+    command = [sys.executable, "-m", "dmcd.cli", "run", "--socket", str(path),
+               "--set", "supervisor.overrun_skipped=1000"]  # fmt: skip
     proc = subprocess.Popen(
-        [sys.executable, "-m", "dmcd.cli", "run", "--socket", str(path)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
+        command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
     )  # fmt: skip
     try:
         deadline = time.monotonic() + 30.0
@@ -197,7 +201,12 @@ def running_daemon(tmp: Path) -> Iterator[Daemon]:
 
 def assert_holds(start: dict[str, Any], status: dict[str, Any]) -> None:
     """``status`` shows the cart holding where ``start`` did."""
-    assert status["state"] == "holding" and status["motion"] == "hold", status
+    assert status["state"] == "holding" and status["motion"] == "hold", (
+        status["state"],
+        status["motion"],
+        status["fault_detail"],
+        status["cycle"],
+    )
     assert status["target"] == start["target"] and status["reference"] == start["reference"], (
         f"the reference moved: {start['target']} -> {status['target']}"
     )
