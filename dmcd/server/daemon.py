@@ -102,7 +102,7 @@ class Daemon:
         self.homed = config.daemon.homed_at_start  # the coordinate is known (set_position)
         self.status_k = -1
         self.server_errors = 0
-        self.telemetry_clock_ns = time.monotonic_ns  # its pacing and budget (tests: a fake)
+        self.telemetry_clock_ns = time.monotonic_ns  # its budget's clock (tests: a fake)
         self.telemetry_from = 0  # the subscriber served first in the next cycle
         self.telemetry_deferred = 0  # notifications the budget put off by a cycle (or more)
         self.status_cache: dict[str, Any] = {}
