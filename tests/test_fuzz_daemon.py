@@ -18,11 +18,11 @@ predicted ones (ids matched, null for unreadable ones; batches as one array line
 oversized line one -32600 then a disconnect; after every example each connection's
 ``status`` shows the daemon holding where it started; overruns during the fuzz (cycles
 that started past a later deadline, each counted once: one host stall of the VM skips
-tens of deadlines at a time, which made skipped deadlines a coin toss here, on old code
-as on new) stay within noise: at most max(20, 3x) the rate of the noisier of two idle windows (while
-the messages are drawn, before, and as long as the fuzz, after; status polled in both as
-often as during the fuzz), over the fuzz's length. The histogram of answers by error
-code is printed (``pytest -s``).
+tens of deadlines at a time) stay within noise: at most max(20, 3x) those of idle chunks
+interleaved with the fuzz chunks, 0.25 s each (the VM's steal comes and goes over seconds:
+a separate idle window before or after was a coin toss, on old code as on new); the idle
+chunks poll status as often as the fuzz does. Printed (``pytest -s``): the histogram of
+answers by error code, and for comparison an idle window while the messages are drawn.
 """
 
 from __future__ import annotations
@@ -485,6 +485,20 @@ def oversized(path: Path, message: bytes, pred: Prediction, stats: Stats) -> Non
     stats.disconnects += 1
 
 
+CHUNK_S = 0.25
+"""The fuzz is measured against idle windows interleaved with it, this long each."""
+
+
+def _idle_for(path: Path, seconds: float) -> None:
+    """No fuzz for ``seconds``, status polled every 10 ms as during the fuzz."""
+    done = threading.Event()
+    poller = threading.Thread(target=_poll, args=(path, done))
+    poller.start()
+    time.sleep(seconds)
+    done.set()
+    poller.join(timeout=10)
+
+
 def _poll(path: Path, done: threading.Event) -> None:
     """``status`` every 10 ms until ``done``."""
     with connect(path, timeout_s=10.0) as sock:
@@ -538,6 +552,10 @@ def test_fuzz_the_running_daemon(daemon: Daemon) -> None:
     start = daemon.start
     t_fuzz = time.monotonic()
     fuzz0 = daemon.status()["cycle"]
+    # fuzz and idle interleaved in chunks of ~0.25 s, so that both see the same VM (its
+    # steal comes and goes over seconds): the overruns of each, summed over the chunks
+    chunked = {"fuzz": 0, "idle": 0, "fuzz_s": 0.0, "idle_s": 0.0}
+    chunk_t, chunk0 = time.monotonic(), fuzz0
     try:
         for messages in examples:
             shares: list[list[tuple[bytes, Prediction]]] = [[] for _ in conns]
@@ -555,33 +573,29 @@ def test_fuzz_the_running_daemon(daemon: Daemon) -> None:
                     shares[i % len(conns)].append((message, pred))
             for conn, share in zip(conns, shares, strict=True):
                 exchange(conn, share, stats, start)
+            if (took := time.monotonic() - chunk_t) >= CHUNK_S:
+                mid = daemon.status()["cycle"]
+                _idle_for(path, took)
+                end = daemon.status()["cycle"]
+                chunked["fuzz"] += mid["overruns"] - chunk0["overruns"]
+                chunked["idle"] += end["overruns"] - mid["overruns"]
+                chunked["fuzz_s"] += took
+                chunked["idle_s"] += took
+                chunk_t, chunk0 = time.monotonic(), daemon.status()["cycle"]
     finally:
         for conn in conns:
             conn.close()
-    fuzz1 = daemon.status()["cycle"]
-    fuzz_s = time.monotonic() - t_fuzz
+    wall_s = time.monotonic() - t_fuzz
     daemon.assert_healthy()
     daemon.assert_fds_back()
 
-    # and idle again, as long as the fuzz, status polled: the noise now
-    t_after = time.monotonic()
-    done = threading.Event()
-    poller = threading.Thread(target=_poll, args=(daemon.path, done))
-    poller.start()
-    time.sleep(fuzz_s)
-    done.set()
-    poller.join(timeout=10)
-    after1 = daemon.status()["cycle"]
-    after_s = time.monotonic() - t_after
-
-    def delta(a: dict[str, Any], b: dict[str, Any]) -> tuple[int, int]:
-        return b["overruns"] - a["overruns"], b["skipped"] - a["skipped"]
-
-    idle_over, idle_skipped = delta(idle0, idle1)
-    fuzz_over, fuzz_skipped = delta(fuzz0, fuzz1)
-    after_over, after_skipped = delta(fuzz1, after1)
-    noise_rate = max(idle_over / idle_s, after_over / after_s)  # overruns per second
-    allowed = max(20.0, 3.0 * noise_rate * fuzz_s)  # the noisier idle window's rate, x3
+    idle_over = idle1["overruns"] - idle0["overruns"]
+    idle_skipped = idle1["skipped"] - idle0["skipped"]
+    # the interleaved chunks judge; the idle window before is printed for comparison
+    fuzz_over, fuzz_s = chunked["fuzz"], chunked["fuzz_s"]
+    chunk_idle_over, chunk_idle_s = chunked["idle"], chunked["idle_s"]
+    noise_rate = chunk_idle_over / chunk_idle_s if chunk_idle_s else 0.0  # overruns per s
+    allowed = max(20.0, 3.0 * noise_rate * fuzz_s)  # the interleaved idle rate, x3
     codes = {
         (k if isinstance(k, str) else f"{k} {protocol.ERROR_CODES[k]}"): n
         for k, n in sorted(stats.kinds.items(), key=lambda kv: -kv[1])
@@ -596,13 +610,14 @@ def test_fuzz_the_running_daemon(daemon: Daemon) -> None:
         f"holding: {stats.checks} status checks, measured position at most "
         f"{stats.worst_offset_m * 1e6:.2f} µm off the target\n"
         f"idle {idle_s:.1f} s (drawing the messages, status polled): {idle_over} overruns, "
-        f"{idle_skipped} skipped; fuzz {fuzz_s:.1f} s: {fuzz_over} overruns (allowed "
-        f"{allowed:.0f}), {fuzz_skipped} skipped; idle after, {after_s:.1f} s: "
-        f"{after_over} overruns, {after_skipped} skipped"
+        f"{idle_skipped} skipped; fuzz {fuzz_s:.1f} s in chunks of {CHUNK_S} s: {fuzz_over} "
+        f"overruns (allowed {allowed:.0f}), against {chunk_idle_over} in the idle chunks "
+        f"between them ({chunk_idle_s:.1f} s; {wall_s:.1f} s in all)"
     )
     assert stats.messages >= MESSAGES
     assert stats.kinds[protocol.INTERNAL_ERROR] == 0
+    assert chunk_idle_s >= 0.5 * wall_s - 1.0  # the chunks did interleave
     assert fuzz_over <= allowed, (
-        f"{fuzz_over} overruns fuzzing; idle {idle_over} before, {after_over} after "
-        f"(skipped deadlines: {idle_skipped}, {fuzz_skipped}, {after_skipped})"
+        f"{fuzz_over} overruns fuzzing, {chunk_idle_over} in the idle chunks between; "
+        f"{idle_over} in the idle window before"
     )
