@@ -47,16 +47,27 @@ def harness(tmp_path: Path) -> Iterator[Harness]:
     finally:
         h.daemon.server.clients.clear()
         h.close()
+        while PEERS:
+            PEERS.pop().close()
+
+
+PEERS: list[socket.socket] = []
+"""The subscribers' far ends, kept open (and non-blocking) until the test's end."""
 
 
 def subscribe(h: Harness, fields_of: list[tuple[str, ...]], rate_hz: float) -> list[Client]:
+    """Subscribers on socket pairs, non-blocking as the server's accepted sockets are; their
+    far ends are appended to :data:`PEERS` (in the same order), where a test can read."""
     clients = []
     for fields in fields_of:
-        ours, _theirs = socket.socketpair()
+        ours, theirs = socket.socketpair()
+        ours.setblocking(False)
+        theirs.setblocking(False)
         client = Client(ours)
         client.subscription = {"fields": fields, "rate_hz": rate_hz}
         h.daemon.server.clients.append(client)
         clients.append(client)
+        PEERS.append(theirs)
     return clients
 
 
@@ -145,36 +156,26 @@ def test_rates_are_paced_in_cycles_exactly(harness: Harness) -> None:
     """1000, 300 and 100 Hz at a 1 ms cycle: every cycle, every 3.33rd, every 10th, over
     the real cycle (flushed to the peers by the socket server), never a burst."""
     h = harness
-    peers = []
     for rate in (1000.0, 300.0, 100.0):
-        ours, theirs = socket.socketpair()
-        ours.setblocking(False)  # as the server's own (accepted) sockets are
-        theirs.setblocking(False)
-        client = Client(ours)
-        client.subscription = {"fields": ("t",), "rate_hz": rate}
-        h.daemon.server.clients.append(client)
-        peers.append(theirs)
+        subscribe(h, [("t",)], rate)
+    peers = list(PEERS)
     data = [b""] * len(peers)
     h.daemon.telemetry_clock_ns = FakeClock(0)  # the budget never bites: pacing alone
 
     def cycle() -> None:
-        # 5 ms of spare time: every send fits (past the window, one client a call)
+        # 5 ms of spare time: every send fits in the window
         h.daemon.step(h.clock.wait_next(), time.monotonic_ns() + 5_000_000)
         for n, peer in enumerate(peers):  # read as a client does, as it comes: unread,
             with contextlib.suppress(BlockingIOError):  # ~280 small sends fill a pair
                 while chunk := peer.recv(1 << 16):
                     data[n] += chunk
 
-    try:
-        cycle()  # the first notification of each: due at once
-        assert all(d.count(b"\n") == 1 for d in data), data
-        data = [b""] * len(peers)
-        for _ in range(300):
-            cycle()
-        got = [[json.loads(line)["params"]["t"] for line in d.splitlines()] for d in data]
-        assert [len(ts) for ts in got] == [300, 90, 30], [len(ts) for ts in got]
-        gaps = [sorted({round(b - a, 6) for a, b in itertools.pairwise(ts)}) for ts in got]
-        assert gaps == [[0.001], [0.003, 0.004], [0.01]], gaps
-    finally:
-        for peer in peers:
-            peer.close()
+    cycle()  # the first notification of each: due at once
+    assert all(d.count(b"\n") == 1 for d in data), data
+    data = [b""] * len(peers)
+    for _ in range(300):
+        cycle()
+    got = [[json.loads(line)["params"]["t"] for line in d.splitlines()] for d in data]
+    assert [len(ts) for ts in got] == [300, 90, 30], [len(ts) for ts in got]
+    gaps = [sorted({round(b - a, 6) for a, b in itertools.pairwise(ts)}) for ts in got]
+    assert gaps == [[0.001], [0.003, 0.004], [0.01]], gaps
