@@ -3,6 +3,28 @@
 ``ControlLoop.step`` takes the cycle's time and the two encoder readings and returns the
 two motor torques; every intermediate value of the cycle stays on the object for the
 telemetry row. No clock, no I/O: the runner owns those.
+
+Time that skips. The cycle's time is t = k·T; when the real-time clock skipped deadlines,
+it jumps by n > 1 periods since the last step (``elapsed_periods``). Each block then
+covers the time that passed, decided per block:
+
+- observer: integrates over n·T (``Observer.elapse``): the model predicts over the gap
+  and corrects once; the difference estimator takes the mean slope of the gap. Not a
+  re-initialisation: the cart kept moving under the last torque and the model knows how.
+- PID integrators: ∫e over n·T (ki·n·T·e, the same backward rule): the error stood
+  that long, and the I term is what corrects a steady force the stall did not change;
+  a hold would lose it and a re-initialisation would drop the friction it carries.
+- PID derivative filters: the error's change over the gap, the filter pole over n·T
+  (the mean slope, not n times it; kd is 0 in the shipped gains).
+- split and gain schedule: no memory of time (the split is a function of this cycle's
+  errors, the schedule's zone of its errors with hysteresis, and a zone change is made
+  bumpless by ``Cascade._switch`` whatever the time step): nothing to do.
+- the reference is sampled at t, so it is where the planned move is by now; the
+  observer's known input (the force or planned acceleration that acted) is the one that
+  acted over the whole gap: real drives keep the last torque until the next SYNC.
+
+The one-period path is what it was (coefficients precomputed; the others computed only
+in the cycle after a skip, then the one-period ones restored).
 """
 
 from __future__ import annotations
@@ -113,6 +135,11 @@ class ControlLoop:
         self.x_ref = self.v_ref = self.a_ref = 0.0
         self.force_n = self.u_nm = self.tau_a_nm = self.tau_b_nm = self.preload_nm = 0.0
         self.initialised = False
+        self.elapsed_periods = 1  # the periods the last step covered (> 1: skipped deadlines)
+        self._t_prev_s: float | None = None  # the time of the last step
+        self._skip_after_s = 1.5 * period_s  # a step later than this after the last skips
+        self._inv_period = 1.0 / period_s
+        self._pids = (self.cascade.vel, self.cascade.acc, self.ffpid.pid)
         self.offset_m = 0.0  # set_position: the coordinate the encoders' zero stands for
         self.declared_m: float | None = None  # set_position, applied at the next measurement
 
@@ -182,11 +209,19 @@ class ControlLoop:
                 self.initialised = False  # the observer restarts at the new coordinate
             x = raw + self.offset_m
             deflection = self.compliance
+        t_prev = self._t_prev_s
+        self._t_prev_s = t_s
         if not self.initialised:
             self.observer.reset(x)
             self.initialised = True
+            t_prev = None  # a fresh start covers no elapsed time
             if not self.has_target and self.reference is None:
                 self.hold(x)
+        periods = 1
+        if t_prev is not None and t_s - t_prev > self._skip_after_s:  # deadlines skipped
+            periods = round((t_s - t_prev) * self._inv_period)
+            self._elapse(periods)
+        self.elapsed_periods = periods
         self.x_meas = x
         ref = self.reference
         if ref is None:
@@ -227,7 +262,16 @@ class ControlLoop:
         else:
             tau_a, tau_b, f = self.splitter.split(u, x - x_ref, v_hat - v_ref, a_hat - a_ref)
         self.tau_a_nm, self.tau_b_nm, self.preload_nm = tau_a, tau_b, f
+        if periods != 1:
+            self._elapse(1)  # the one-period coefficients for the next cycle
         return tau_a, tau_b
+
+    def _elapse(self, periods: int) -> None:
+        """The blocks with memory of time cover ``periods`` periods in the next update."""
+        self.observer.elapse(periods)
+        dt_s = periods * self.period_s
+        for pid in self._pids:
+            pid.dt_s = dt_s if periods != 1 else pid.period_s
 
     @property
     def inner_pid(self) -> Pid:

@@ -209,18 +209,12 @@ def kalman_gain(
     return (gain[0], gain[1], gain[2], gain[3])
 
 
-def error_poles(gain: tuple[float, ...], period_s: float) -> list[complex]:
-    """Eigenvalues of the estimation-error dynamics (I − L·C)·A (for checks, numpy)."""
-    n = len(gain)
-    a = np.array(transition_matrix(n, period_s))
-    lc = np.outer(np.array(gain), a[0])
-    return [complex(z) for z in np.linalg.eigvals(a - lc)]
-
-
 class Observer:
     """Estimates (x, v, a) of the cart from one position measurement per period.
 
-    Call ``reset`` with the known state before the first ``update`` (else the first finite
+    When deadlines were skipped, ``elapse(n)`` before ``update`` makes that update cover
+    the n periods since the last one (``elapse(1)`` after it restores the one-period
+    coefficients). Call ``reset`` with the known state before the first ``update`` (else the first finite
     measurement starts it at rest). A NaN, infinite or absurd (innovation > 1e150 m)
     measurement skips the correction: the estimate is predicted only.
     """
@@ -228,6 +222,7 @@ class Observer:
     __slots__ = (
         "_a",
         "_alpha",
+        "_alpha1",
         "_g0",
         "_g1",
         "_g2",
@@ -239,6 +234,7 @@ class Observer:
         "_j",
         "_mode",
         "_ready",
+        "_one",
         "_v",
         "_x",
         "config",
@@ -290,6 +286,9 @@ class Observer:
             gain = ()
             self._alpha = 1.0 - math.exp(-2.0 * math.pi * config.velocity_filter_hz * period)
             self._mode = 0
+        self._alpha1 = self._alpha
+        # the one-period coefficients, restored by elapse(1) exactly (bit-for-bit)
+        self._one = (self._h, self._inv_h, self._h2, self._h3, self._alpha)
         self.gain = gain
         """The correction gain L (per state: 1, 1/s, 1/s², 1/s³); empty for ``difference``."""
         if gain:
@@ -311,6 +310,29 @@ class Observer:
         self._a = a_m_s2 if a_m_s2 - a_m_s2 == 0.0 else 0.0
         self._j = 0.0
         self._ready = True
+
+    def elapse(self, periods: int) -> None:
+        """The next ``update`` covers ``periods`` periods (deadlines were skipped); 1 restores
+        the precomputed one-period coefficients.
+
+        Over n periods: the model predicts over h = n·T (abg, kalman: the transition
+        matrix of n·T, the same fixed gain L corrects, as a filter that missed n − 1
+        measurements and predicted through them); ``difference`` takes the backward
+        difference over n·T (the mean velocity of the gap) through its low pass as n
+        samples of it would pass, α_n = 1 − (1 − α)^n. Computed here, off the one-period
+        path, only when the time skips.
+        """
+        if periods == 1:
+            self._h, self._inv_h, self._h2, self._h3, self._alpha = self._one
+            return
+        if not (type(periods) is int and periods > 1):
+            raise ValueError(f"periods must be an int >= 1, got {periods!r}")
+        h = periods * self.period_s
+        self._h = h
+        self._inv_h = 1.0 / h
+        self._h2 = 0.5 * h * h
+        self._h3 = h * h * h / 6.0
+        self._alpha = 1.0 - (1.0 - self._alpha1) ** periods
 
     def update(self, x_meas_m: float, u_accel_m_s2: float = 0.0) -> tuple[float, float, float]:
         """(x̂ m, v̂ m/s, â m/s²) after the measurement ``x_meas_m`` of this period.

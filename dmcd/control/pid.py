@@ -4,6 +4,17 @@ The integrator stores the integral *term* (output units), not the integral of th
 so changing ``ki`` never jumps the output; ``transfer`` moves a jump caused by a ``kp``
 change into the integrator (bumpless switching between gain-schedule zones). Time is
 passed in as the fixed period; nothing here reads a clock.
+
+Skipped deadlines: ``dt_s`` is the time the next ``update`` covers, the period unless the
+caller sets it (the control loop does, for the one update after a stall, then puts the
+period back). Over an elapsed time h the integrator adds ki·h·(e_prev + e)/2, the
+trapezoid between the gap's two samples: the error in between is unknown, it drifted
+from one to the other while the torque stood still, and the backward rule of the
+one-period path would count the latest error over the whole gap (in lockstep, 60
+skipped deadlines mid-move: a peak following error of 116 µm against 75 µm with the
+trapezoid; ``bench/bench_stall.py``). The D filter takes the error's change over h with
+its pole over h (backward Euler, as on the one-period path): the mean slope of the gap,
+not n times it.
 """
 
 from __future__ import annotations
@@ -53,8 +64,8 @@ class Pid:
     """
 
     __slots__ = (
-        "antiwindup", "d_term", "i_term", "p_term", "period_s", "prev_error", "sat_sign",
-        "saturated",
+        "antiwindup", "d_term", "dt_s", "i_term", "p_term", "period_s", "prev_error",
+        "sat_sign", "saturated",
     )  # fmt: skip
 
     def __init__(self, period_s: float, antiwindup: str = "conditioned") -> None:
@@ -63,6 +74,7 @@ class Pid:
                 f"antiwindup must be one of {', '.join(ANTIWINDUP_MODES)}, got {antiwindup!r}"
             )
         self.period_s = period_s
+        self.dt_s = period_s  # what the next update covers (skipped deadlines: more)
         self.antiwindup = antiwindup
         self.p_term = 0.0
         self.i_term = 0.0
@@ -97,10 +109,14 @@ class Pid:
         scheme compares the torque before and after saturation.
         """
         t = self.period_s
+        if self.dt_s == t:
+            i_new = self.i_term + ki * t * error
+        else:  # a gap of skipped deadlines: the trapezoid between its two samples
+            t = self.dt_s
+            i_new = self.i_term + ki * t * (0.5 * (error + self.prev_error))
         p = kp * error
         # backward Euler of kd·N·s/(s + N): d_k = (d_{k-1} + kd·N·(e_k − e_{k−1}))/(1 + N·T)
         d = (self.d_term + kd * n * (error - self.prev_error)) / (1.0 + n * t) if kd > 0.0 else 0.0
-        i_new = self.i_term + ki * t * error
         mode = self.antiwindup
         total = p + i_new + d + offset
         saturated = total > limit or total < -limit

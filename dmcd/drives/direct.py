@@ -3,6 +3,12 @@
 Torques written in cycle k act from the SYNC of cycle k+1 when ``delay_cycles`` is 1, as
 a synchronous RPDO does on the bus (the default, so the two backends agree); with 0 they
 act at once, over the period that follows the cycle that computed them.
+
+Elapsed time: ``sync(t_s)`` advances the plant by the periods since the last SYNC,
+round(Δt/T), once per period (at least one, as before, when t does not move on): a
+runner that skipped deadlines finds the cart where real drives would have let it roll.
+Over a gap the torques are those a synchronous RPDO leaves acting: the last applied
+ones until this SYNC (``delay_cycles`` 1), the last written ones (0).
 """
 
 from __future__ import annotations
@@ -28,14 +34,21 @@ class DirectDrives:
         self.active = (0.0, 0.0)  # torques acting on the plant now
         self.pending = (0.0, 0.0)  # written, waiting for the next SYNC
         self.started = False
+        self.t_s = 0.0  # the last SYNC's time
+        self._skip_after_s = 1.5 * period_s
 
     def sync(self, t_s: float) -> Feedback:
         if self.started:
-            # the period since the last SYNC passes under the torques that were active
+            # the periods since the last SYNC pass under the torques that were active
             torques = self.active if self.delay_cycles else self.pending
-            self.cart.step(torques[0], torques[1], self.period_s)
+            period = self.period_s
+            self.cart.step(torques[0], torques[1], period)
+            if t_s - self.t_s > self._skip_after_s:  # deadlines skipped: the cart rolled on
+                for _ in range(round((t_s - self.t_s) / period) - 1):
+                    self.cart.step(torques[0], torques[1], period)
             self.active = self.pending
         self.started = True
+        self.t_s = t_s
         counts_a, counts_b = self.cart.encoder_counts()
         scale = self.cart.linear_scale_m()
         return Feedback(t_s, counts_a, counts_b, True, math.nan if scale is None else scale)

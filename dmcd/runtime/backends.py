@@ -3,7 +3,8 @@
 ``virtual``: a python-can virtual bus (a fresh channel per run) with two simulated EPOS3
 drives on the same plant, set up over SDO by the master exactly as real drives would be,
 then run in lockstep: the drives process their frames right after each SYNC, in the
-caller's thread, so a run is bit-for-bit repeatable.
+caller's thread, so a run is bit-for-bit repeatable. Their clock is the master's cycle
+time: when the master skips deadlines, the plant advances by the periods that passed.
 """
 
 from __future__ import annotations
@@ -153,6 +154,9 @@ def open_backend(
             d.master_node_id, d.master_heartbeat_ms / 1000.0, pump=sim.pump, listener=logger,
             drive_heartbeat_timeout_s=heartbeat_timeout_s(config), between=sim.between_cycles,
         )  # fmt: skip
+        # the drives' clock is the master's cycle time (k·T, jumping over skipped
+        # deadlines): a stalled master finds the cart where it rolled meanwhile
+        sim.use_time_source(lambda: drives.t_s)
         enable(drives, d.enable_timeout_cycles, period)
         return Backend(drives, sim.cart, stack, drives, sim)
     except BaseException:

@@ -17,7 +17,7 @@ import os
 import sys
 import time
 from array import array
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -120,6 +120,44 @@ class LockstepClock:
 
     def now_ns(self) -> int:
         return max(self._k, 0) * self._period_ns
+
+
+class SkippingClock(LockstepClock):
+    """A lockstep clock whose host stalls on cue: deadlines skipped as a real-time clock
+    skips them after an overrun, in simulated time (repeatable, no wall clock).
+
+    ``skips`` maps a deadline ``k`` to how many deadlines are skipped from it on: the
+    cycle after ``k − 1`` is then ``k + n``, with ``skipped = n`` (a stall of n periods,
+    as ``RealTimeClock`` reports it). ``skip_next(n)`` schedules a stall for the next
+    cycle at run time. Jitter stays 0; ``time_s(k)`` is still ``k·T``.
+    """
+
+    __slots__ = ("_skips",)
+
+    def __init__(self, period_s: float, skips: Mapping[int, int] | None = None) -> None:
+        super().__init__(period_s)
+        self._skips: dict[int, int] = {}
+        for k, n in (skips or {}).items():
+            self._add(k, n)
+
+    def _add(self, k: int, n: int) -> None:
+        if type(k) is not int or k < 0:
+            raise ValueError(f"skips: a deadline must be an int >= 0, got {k!r}")
+        if type(n) is not int or n < 1:
+            raise ValueError(f"skips[{k}] must be an int >= 1 deadlines, got {n!r}")
+        self._skips[k] = n
+
+    def skip_next(self, n: int) -> None:
+        """The next cycle comes ``n`` deadlines late (``skipped = n``)."""
+        self._add(self._k + 1, n)
+
+    def wait_next(self) -> CycleTiming:
+        k = self._k + 1
+        skipped = self._skips.pop(k, 0)
+        k += skipped
+        self._k = k
+        t = k * self._period_ns
+        return CycleTiming(k, t, t, 0, skipped)
 
 
 class _Timespec(ctypes.Structure):

@@ -1,7 +1,8 @@
 """The simulation's clock and its canopen Network: every frame sent is stamped in sim time.
 
 The SYNC is the clock of a lockstep run: the first SYNC is t = 0, each later one advances
-simulated time by one period. Frames the simulated drives send (their own and those of
+simulated time by one period (or by the periods its time source says have passed: a
+master that skipped deadlines, ``SimulatedCart``). Frames the simulated drives send (their own and those of
 canopen's SDO server) carry that time in ``msg.timestamp``, so that a log of a lockstep
 run reads in simulated time (a virtual bus keeps it with ``preserve_timestamps=True``).
 """
@@ -20,7 +21,8 @@ class SimClock:
     """Simulated time in whole nanoseconds (no drift): ``ticks`` periods since the start.
 
     ``syncs`` counts every SYNC the simulation handled (the first one does not advance
-    time, so ``ticks == syncs - 1`` after it).
+    time, so ``ticks == syncs - 1`` after it while every SYNC is one period; periods
+    that pass with no SYNC, a stalled or silent master, add ticks only).
     """
 
     __slots__ = ("period_ns", "period_s", "syncs", "ticks", "time_ns", "time_s")

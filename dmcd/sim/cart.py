@@ -1,10 +1,13 @@
 """Two simulated EPOS3 drives sharing one plant, on one python-can bus.
 
 Timing, per SYNC (the clock of the simulation; the first SYNC is t = 0 and steps
-nothing, each later one advances simulated time by one period):
+nothing, each later one advances simulated time by the periods that have passed: one,
+unless a ``time_source`` says more, see below):
 
-1. the plant steps once over the period that just ended, with the torques that were
-   active since the previous SYNC (both drives');
+1. the plant steps over the periods that just ended, once per period, with the torques
+   that were active since the previous SYNC (both drives'); in all but the last of
+   them the drives also supervise (heartbeat consumers, quick stop) and send their
+   heartbeats, as real drives with clocks of their own do while the master is silent;
 2. each drive latches its motor's encoder and speed, checks its heartbeat consumer and
    quick stop, sends its due synchronous TPDOs (if operational) and its heartbeat;
 3. each operational drive applies the synchronous RPDOs received since the last SYNC:
@@ -15,6 +18,21 @@ So a torque written after SYNC k acts on the plant over [t_{k+1}, t_{k+2}], exac
 applies at once: it acts over the period in which it arrived (like ``delay_cycles=0``).
 Time advances only on a SYNC that some drive sees in NMT pre-operational or operational
 (or, while the bus is off, on every SYNC the master sends: see ``bus_off``).
+
+Elapsed time. Without a ``time_source`` every SYNC is one period (lockstep tests that
+step the drives themselves). With one (a function returning seconds on any steady time
+base), a SYNC advances by round((now − now at the first SYNC)/T) − ticks periods, ≥ 0:
+a master that stalled and skipped deadlines finds the cart where real drives would have
+let it roll under the last torques. Two sources:
+
+- the master's cycle time, in the embedded simulation (same process, virtual bus):
+  ``open_backend`` sets ``time_source`` to the ``CanopenDrives`` cycle time, t = k·T
+  (jumping when deadlines were skipped), so lockstep runs stay exact and repeatable;
+- the wall clock, in a process of its own (``dmcd sim-drives``):
+  ``time_source=time.monotonic`` (:data:`WALL_CLOCK`), quantised to whole periods by the
+  rounding; SYNCs that the process takes late in a burst advance 0 periods each after
+  the first, so simulated time never runs ahead of the wall clock. Call ``idle_tick``
+  when no SYNC came for a while: it catches up to now the same way.
 
 Bus faults (python-can's virtual bus has none of its own): ``inject_error_frame`` puts
 one error frame on the bus as Linux SocketCAN delivers it to the master, and
@@ -27,6 +45,8 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
+from collections.abc import Callable
 
 import can
 
@@ -54,6 +74,11 @@ CAN_ERR_CRTL_ACTIVE = 0x40  # data[1]: recovered to error active state
 ERROR_FRAME_KINDS = ("bus_off", "error_passive", "error_warning", "error_active", "restarted")
 _DEFAULT_TX_ERRORS = {"error_passive": 128, "error_warning": 96}
 
+TimeSource = Callable[[], float]
+"""Seconds on a steady time base; only differences count (quantised to periods)."""
+WALL_CLOCK: TimeSource = time.monotonic
+"""The time source for drives in a process of their own."""
+
 THREAD_POLL_S = 0.005
 """recv timeout of the background pump (s): how fast ``stop_thread`` is noticed."""
 
@@ -78,6 +103,7 @@ class SimulatedCart:
         period_s: float,
         node_ids: tuple[int, int] = (1, 2),
         config: SimDriveConfig = SimDriveConfig(),  # noqa: B008 - frozen, shared safely
+        time_source: TimeSource | None = None,
     ) -> None:
         if (len(node_ids) != 2 or node_ids[0] == node_ids[1]
                 or not all(type(n) is int and 1 <= n <= 127 for n in node_ids)):  # fmt: skip
@@ -93,6 +119,9 @@ class SimulatedCart:
         self.handler_errors = 0
         self.ignored_syncs = 0
         self.lost_frames = 0  # received while the bus was off: never seen by a drive
+        self.time_source: TimeSource | None = time_source  # None: one period per SYNC
+        self._t0_s: float | None = None  # the source's time at tick 0
+        self.skipped_periods = 0  # periods that passed with no SYNC (stalls of the master)
         self._started = False
         self._sync_cobs: tuple[int, ...] = ()
         self._ready = False
@@ -140,7 +169,10 @@ class SimulatedCart:
             return
         cart = self.cart
         clock = self.clock
-        if self._started:
+        n = self._periods_due()
+        if self._started and n:
+            if n > 1:
+                self._idle(n - 1)  # the master stalled: the drives' own clocks went on
             clock.advance()
             cart.step(a.torque_nm, b.torque_nm, clock.period_s)
         self._started = True
@@ -278,18 +310,51 @@ class SimulatedCart:
         self._dispatch(msg)
 
     def idle_tick(self) -> None:
-        """One period passes without a SYNC: the master has gone silent. As real drives
-        with clocks of their own, the plant moves on under the active torques and the
-        drives supervise their heartbeat consumers (no TPDO: nothing asked for one)."""
+        """Time passes without a SYNC: the master has gone silent. One period, or with a
+        ``time_source`` the periods up to now. As real drives with clocks of their own,
+        the plant moves on under the active torques and the drives supervise their
+        heartbeat consumers (no TPDO: nothing asked for one)."""
         if not self._started:
             return
+        n = self._periods_due()
+        if n:
+            self._idle(n)
+
+    def use_time_source(self, source: TimeSource | None) -> None:
+        """From the next SYNC on, time is ``source``'s (None: one period per SYNC); its
+        origin is taken at that SYNC, which advances nothing more than it would have."""
+        self.time_source = source
+        self._t0_s = None
+
+    def _periods_due(self) -> int:
+        """The periods to advance now: 1 without a time source; else those elapsed since
+        the last advance by the source, whole periods by rounding (0 if none)."""
+        source = self.time_source
+        if source is None:
+            return 1
+        now = source()
+        clock = self.clock
+        t0 = self._t0_s
+        if t0 is None:  # the origin: now is the present tick (+1 if this SYNC advances)
+            ticks = clock.ticks + (1 if self._started else 0)
+            self._t0_s = now - ticks * clock.period_s
+            return 1 if self._started else 0
+        n = round((now - t0) / clock.period_s) - clock.ticks
+        return n if n > 0 else 0
+
+    def _idle(self, periods: int) -> None:
+        """``periods`` periods with no SYNC: plant stepped once per period under the active
+        torques, the drives supervising and sending their heartbeats after each."""
         a, b = self.drives
         cart = self.cart
-        self.clock.advance()
-        cart.step(a.torque_nm, b.torque_nm, self.clock.period_s)
-        counts_a, counts_b = cart.encoder_counts()
-        a.latch_and_transmit(-1, counts_a, cart.w_a_m_s)
-        b.latch_and_transmit(-1, counts_b, cart.w_b_m_s)
+        clock = self.clock
+        self.skipped_periods += periods
+        for _ in range(periods):
+            clock.advance()
+            cart.step(a.torque_nm, b.torque_nm, clock.period_s)
+            counts_a, counts_b = cart.encoder_counts()
+            a.latch_and_transmit(-1, counts_a, cart.w_a_m_s)
+            b.latch_and_transmit(-1, counts_b, cart.w_b_m_s)
 
     def between_cycles(self) -> int:
         """The master is about to send its next SYNC (lockstep): what is waiting is
