@@ -48,3 +48,9 @@ daemon:
   fifo_priority: 80
   lock_memory: true
   state_dir: /var/lib/dmcd     # flight recordings (systemd StateDirectory=dmcd)
+
+# a real-time host keeps its period: a few deadlines skipped in a row is already a fault
+# (the simulation's defaults, config/sim.yaml, ride out the stalls of a laptop or a VM)
+supervisor:
+  overrun_skipped: 100         # this many deadlines skipped ...
+  overrun_window_cycles: 1000  # ... within this many cycles: a quick stop

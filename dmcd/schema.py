@@ -223,8 +223,12 @@ class SupervisorConfig:
     frozen_cycles: int = 20  # an encoder unchanged this long while the reference moves
     frozen_speed_m_s: float = 5e-3  # "moves": at least this fast
     drive_heartbeat_factor: float = 2.5  # a drive's heartbeat lost after this × its period
-    overrun_skipped: int = 100  # this many deadlines skipped ...
-    overrun_window_cycles: int = 1000  # ... within this many cycles: the cycle is failing
+    # this many deadlines skipped within that many cycles: the cycle is failing. The
+    # defaults suit the simulation on a non-real-time host (a single stall under 0.4 s
+    # passes, as the simulated drives' heartbeat consumers do; a host that loses 40 % of
+    # its deadlines does not); config/cart.yaml sets the real cart's 100 within 1000
+    overrun_skipped: int = 400
+    overrun_window_cycles: int = 1000
     quickstop_amax: float = 0.2  # the planned quick stop's limits (vmax is move.vmax)
     quickstop_jmax: float = 2.0
     quickstop_smax: float = 50.0

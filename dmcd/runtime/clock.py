@@ -147,6 +147,11 @@ class SkippingClock(LockstepClock):
             raise ValueError(f"skips[{k}] must be an int >= 1 deadlines, got {n!r}")
         self._skips[k] = n
 
+    @property
+    def k(self) -> int:
+        """The cycle last returned (−1 before the first)."""
+        return self._k
+
     def skip_next(self, n: int) -> None:
         """The next cycle comes ``n`` deadlines late (``skipped = n``)."""
         self._add(self._k + 1, n)
