@@ -12,7 +12,9 @@ Per case (move profile x phase x n) the figures at the first cycle after the sta
 - ``fe``: the following error the supervisor sees, x_ref − x (measured), m;
 - ``fe_peak``: the largest |x_ref − x| over the 0.3 s after the stall;
 - ``fault``: the fault latched by the end of the run (None: none);
-- ``final``: |true position − target| at the end (1 s after the move ended), m.
+- ``final``: |true position − target| at the end (1 s after the move ended), m;
+- ``cycle_ms``: the wall time of the cycle after the stall (the simulated drives step
+  the plant once per elapsed period in it; one run, measured, not asserted).
 
 Profiles: ``default`` (the configuration's move limits, a 5 cm move) and ``fast``
 (move.vmax=0.2 amax=2 jmax=50 smax=2000, a 20 cm move, the issue's soak). Phases: ``move``
@@ -43,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a ch
 
 from dmcd.config import apply_overrides
 from dmcd.runtime.backends import open_backend
-from dmcd.runtime.clock import CycleTiming
+from dmcd.runtime.clock import CycleTiming, LockstepClock
 from dmcd.schema import Config
 from dmcd.server.daemon import Daemon
 from dmcd.server.protocol import Request
@@ -63,7 +65,7 @@ class Stepped:
         self.period_ns = round(config.period_s * 1e9)
         self.daemon = Daemon(config, str(tmp / "dmcd.sock"))
         self.daemon.backend = open_backend(config, START_M)
-        self.daemon.build(_NoClock(config.period_s))  # the timings are made here
+        self.daemon.build(LockstepClock(config.period_s))  # stored; the timings are made here
         self.k = -1
         self.calls = 0
 
@@ -82,14 +84,6 @@ class Stepped:
         self.daemon.recorder.close()
         self.daemon.server.close()
         self.daemon.backend.close()
-
-
-class _NoClock:
-    """What ``Daemon.build`` stores as its clock; the bench passes timings itself."""
-
-    def __init__(self, period_s: float) -> None:
-        self.period_s = period_s
-        self.period_ns = round(period_s * 1e9)
 
 
 def run_case(profile: str, phase: str, n: int, core_one_period: bool) -> dict[str, Any]:
@@ -114,7 +108,9 @@ def run_case(profile: str, phase: str, n: int, core_one_period: bool) -> dict[st
                 s.cycle()
             cart = d.backend.cart
             assert cart is not None
-            s.cycle(n)
+            started = time.perf_counter()
+            s.cycle(n)  # the drives catch up n periods of plant in this cycle
+            catch_up_s = time.perf_counter() - started
             v_err = loop.v_hat - cart.v_m_s
             fe = loop.x_ref - loop.x_meas
             fe_true = loop.x_ref - cart.x_m
@@ -131,7 +127,7 @@ def run_case(profile: str, phase: str, n: int, core_one_period: bool) -> dict[st
                 "v_err": v_err, "fe": fe, "fe_true": fe_true, "fe_peak": fe_peak,
                 "fault": None if report is None else f"{report.kind}: {report.cause}",
                 "final": abs(cart.x_m - target) if report is None else None,
-                "state": d.state,
+                "state": d.state, "cycle_ms": catch_up_s * 1e3,
             }  # fmt: skip
         finally:
             s.close()
@@ -142,8 +138,11 @@ def main() -> int:
     p.add_argument("--skips", default="5,20,60", help="deadlines skipped per case")
     p.add_argument("--profiles", default="default,fast")
     p.add_argument("--phases", default="move,standstill")
-    p.add_argument("--core-one-period", action="store_true",
-                   help="the core takes every step as one period (the plant still rolls on)")  # fmt: skip
+    p.add_argument(
+        "--core-one-period",
+        action="store_true",
+        help="the core takes every step as one period (the plant rolls on)",
+    )
     p.add_argument("--json", action="store_true", help="one JSON object per case")
     args = p.parse_args()
     rows = []
@@ -156,12 +155,12 @@ def main() -> int:
                     print(json.dumps(row), flush=True)
     if not args.json:
         print(f"{'profile':8} {'phase':10} {'n':>3} {'v_err mm/s':>11} {'fe µm':>9} "
-              f"{'fe_peak µm':>11} {'final µm':>9}  fault")  # fmt: skip
+              f"{'fe_peak µm':>11} {'final µm':>9} {'cycle ms':>8}  fault")  # fmt: skip
         for r in rows:
             final = "-" if r["final"] is None else f"{r['final'] * 1e6:.2f}"
             print(f"{r['profile']:8} {r['phase']:10} {r['skipped']:>3} {r['v_err'] * 1e3:11.3f} "
-                  f"{r['fe'] * 1e6:9.1f} {r['fe_peak'] * 1e6:11.1f} {final:>9}  "
-                  f"{r['fault'] or 'none'}")  # fmt: skip
+                  f"{r['fe'] * 1e6:9.1f} {r['fe_peak'] * 1e6:11.1f} {final:>9} "
+                  f"{r['cycle_ms']:8.2f}  {r['fault'] or 'none'}")  # fmt: skip
     return 0
 
 

@@ -244,10 +244,10 @@ run faulted on overruns), which at 0.2 s would withhold a ping; 1 s rides that o
 
 
 def test_watchdog_pings_every_half_interval_while_healthy(start: Start) -> None:
-    # the overrun fault (100 skipped in 1000 cycles) is tested in test_supervisor and
-    # test_faults; here a VM stall must not end the healthy run (up to ~0.25 s: beyond
-    # that half a ping interval is skipped and the ping rightly withheld)
-    service = start("--set", "supervisor.overrun_skipped=500", watchdog_usec=PACING_USEC)
+    # the overrun fault on its default (the simulation's 400 within 1000: a VM's stall
+    # of ~0.1 s passes; test_stall shows the fault at the threshold); a stall beyond
+    # ~0.25 s would skip half a ping interval and rightly withhold the ping
+    service = start(watchdog_usec=PACING_USEC)
     ready = service.wait_ready()
     assert _call(service, "move", position=0.002)["to"] == 0.002  # a busy cycle: still healthy
     time.sleep(5.5)

@@ -489,23 +489,47 @@ CHUNK_S = 0.25
 """The fuzz is measured against idle windows interleaved with it, this long each."""
 
 
+class Poller:
+    """``status`` every 10 ms on a thread of its own until ``stop``, which re-raises what
+    failed in the thread (an assert there would otherwise only be a warning)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.done = threading.Event()
+        self.error: BaseException | None = None
+        self.polls = 0
+        self.thread = threading.Thread(target=self._run, name="status-poller")
+        self.thread.start()
+
+    def _run(self) -> None:
+        try:
+            with connect(self.path, timeout_s=10.0) as sock:
+                reader = Lines(sock)
+                while not self.done.wait(0.01):
+                    sock.sendall(STATUS)
+                    doc = reader.read()
+                    assert doc is not None, "the daemon closed the status connection"
+                    state = doc["result"]["state"]
+                    assert state == "holding", f"status while idle: {doc['result']}"
+                    self.polls += 1
+        except BaseException as exc:  # handed to the test thread by stop()
+            self.error = exc
+
+    def stop(self) -> None:
+        self.done.set()
+        self.thread.join(timeout=10)
+        assert not self.thread.is_alive(), "the status poller did not stop within 10 s"
+        if self.error is not None:
+            raise AssertionError(f"the status poller failed: {self.error!r}") from self.error
+
+
 def _idle_for(path: Path, seconds: float) -> None:
     """No fuzz for ``seconds``, status polled every 10 ms as during the fuzz."""
-    done = threading.Event()
-    poller = threading.Thread(target=_poll, args=(path, done))
-    poller.start()
-    time.sleep(seconds)
-    done.set()
-    poller.join(timeout=10)
-
-
-def _poll(path: Path, done: threading.Event) -> None:
-    """``status`` every 10 ms until ``done``."""
-    with connect(path, timeout_s=10.0) as sock:
-        reader = Lines(sock)
-        while not done.wait(0.01):
-            sock.sendall(STATUS)
-            assert reader.read()["result"]["state"] == "holding"
+    poller = Poller(path)
+    try:
+        time.sleep(seconds)
+    finally:
+        poller.stop()
 
 
 @pytest.fixture
@@ -535,14 +559,11 @@ def test_fuzz_the_running_daemon(daemon: Daemon) -> None:
     # costs: its percentiles are recomputed every 0.5 s).
     idle0 = daemon.status()["cycle"]
     t_idle = time.monotonic()
-    done = threading.Event()
-    poller = threading.Thread(target=_poll, args=(daemon.path, done))
-    poller.start()
+    poller = Poller(daemon.path)
     try:
         generate()
     finally:
-        done.set()
-        poller.join(timeout=10)
+        poller.stop()
     idle1 = daemon.status()["cycle"]
     idle_s = time.monotonic() - t_idle
     digest = hashlib.sha256(b"\n".join(m for ex in examples for m in ex)).hexdigest()[:12]

@@ -169,11 +169,9 @@ def running_daemon(tmp: Path) -> Iterator[Daemon]:
     state = tmp / "state"  # flight recordings (dump, faults) stay in the test's directory
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "STATE_DIRECTORY": str(state),
            "XDG_STATE_HOME": str(state)}  # fmt: skip
-    # the overrun fault (100 deadlines skipped within 1000 cycles) is tested in
-    # test_supervisor and test_faults; here a 0.1 s stall of CI's VM must not end the hold
-    # these tests check (a clean CI run faulted mid-fuzz)
-    command = [sys.executable, "-m", "dmcd.cli", "run", "--socket", str(path),
-               "--set", "supervisor.overrun_skipped=1000"]  # fmt: skip
+    # the overrun fault on its default (the simulation's: 400 deadlines skipped within
+    # 1000 cycles, which a VM's stall of 0.1 s or more rides out; test_stall shows it)
+    command = [sys.executable, "-m", "dmcd.cli", "run", "--socket", str(path)]
     proc = subprocess.Popen(
         command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
     )  # fmt: skip

@@ -256,6 +256,8 @@ def test_the_direct_backend_advances_the_plant_by_the_periods_that_passed(delay:
 class Stalling(Harness):
     """The lockstep daemon of test_faults on a clock that skips deadlines on cue."""
 
+    clock: SkippingClock
+
     def __init__(self, tmp_path: Path, overrides: list[str]) -> None:
         super().__init__(tmp_path, overrides)
         self.clock = SkippingClock(self.daemon.period)

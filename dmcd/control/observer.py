@@ -214,9 +214,10 @@ class Observer:
 
     When deadlines were skipped, ``elapse(n)`` before ``update`` makes that update cover
     the n periods since the last one (``elapse(1)`` after it restores the one-period
-    coefficients). Call ``reset`` with the known state before the first ``update`` (else the first finite
-    measurement starts it at rest). A NaN, infinite or absurd (innovation > 1e150 m)
-    measurement skips the correction: the estimate is predicted only.
+    coefficients). Call ``reset`` with the known state before the first ``update`` (else
+    the first finite measurement starts it at rest). A NaN, infinite or absurd
+    (innovation > 1e150 m) measurement skips the correction: the estimate is predicted
+    only.
     """
 
     __slots__ = (
@@ -233,8 +234,8 @@ class Observer:
         "_inv_h",
         "_j",
         "_mode",
-        "_ready",
         "_one",
+        "_ready",
         "_v",
         "_x",
         "config",

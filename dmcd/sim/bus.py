@@ -2,9 +2,10 @@
 
 The SYNC is the clock of a lockstep run: the first SYNC is t = 0, each later one advances
 simulated time by one period (or by the periods its time source says have passed: a
-master that skipped deadlines, ``SimulatedCart``). Frames the simulated drives send (their own and those of
-canopen's SDO server) carry that time in ``msg.timestamp``, so that a log of a lockstep
-run reads in simulated time (a virtual bus keeps it with ``preserve_timestamps=True``).
+master that skipped deadlines, ``SimulatedCart``). Frames the simulated drives send
+(their own and those of canopen's SDO server) carry that time in ``msg.timestamp``, so
+that a log of a lockstep run reads in simulated time (a virtual bus keeps it with
+``preserve_timestamps=True``).
 """
 
 from __future__ import annotations
