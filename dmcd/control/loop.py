@@ -136,7 +136,7 @@ class ControlLoop:
         self.force_n = self.u_nm = self.tau_a_nm = self.tau_b_nm = self.preload_nm = 0.0
         self.initialised = False
         self.elapsed_periods = 1  # the periods the last step covered (> 1: skipped deadlines)
-        self._t_prev_s: float | None = None  # the time of the last step
+        self._t_prev_s = math.inf  # the time of the last step (inf: none yet)
         self._skip_after_s = 1.5 * period_s  # a step later than this after the last skips
         self._inv_period = 1.0 / period_s
         self._pids = (self.cascade.vel, self.cascade.acc, self.ffpid.pid)
@@ -214,11 +214,11 @@ class ControlLoop:
         if not self.initialised:
             self.observer.reset(x)
             self.initialised = True
-            t_prev = None  # a fresh start covers no elapsed time
+            t_prev = math.inf  # a fresh start covers no elapsed time
             if not self.has_target and self.reference is None:
                 self.hold(x)
         periods = 1
-        if t_prev is not None and t_s - t_prev > self._skip_after_s:  # deadlines skipped
+        if t_s - t_prev > self._skip_after_s:  # deadlines skipped
             periods = round((t_s - t_prev) * self._inv_period)
             self._elapse(periods)
         self.elapsed_periods = periods
