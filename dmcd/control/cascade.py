@@ -13,6 +13,10 @@ HOLD (NEAR with a small velocity error: the velocity error is dropped so the int
 on position alone). At a zone change the output under the old and the new zone is
 computed from the same state; any jump beyond ``max_switch_jump_nm`` is absorbed by the
 innermost integrator, so the torque step at a switch never exceeds the bound.
+
+Skipped deadlines: the schedule has no memory of time (its zone follows this cycle's
+errors, with hysteresis; a switch is bumpless at any time step), so nothing changes here;
+the PIDs cover the elapsed time through their ``dt_s`` (``ControlLoop`` sets it).
 """
 
 from __future__ import annotations

@@ -11,9 +11,11 @@ covers the time that passed, decided per block:
 - observer: integrates over n·T (``Observer.elapse``): the model predicts over the gap
   and corrects once; the difference estimator takes the mean slope of the gap. Not a
   re-initialisation: the cart kept moving under the last torque and the model knows how.
-- PID integrators: ∫e over n·T (ki·n·T·e, the same backward rule): the error stood
-  that long, and the I term is what corrects a steady force the stall did not change;
-  a hold would lose it and a re-initialisation would drop the friction it carries.
+- PID integrators: ∫e over n·T, by the trapezoid between the gap's two samples
+  (ki·n·T·(e_prev + e)/2): the error was there that long, and the I term carries the
+  steady force (friction) a re-initialisation would drop; the backward rule of the
+  one-period path would count the latest error over the whole gap (a peak following
+  error of 116 µm against 75 µm after 60 skipped deadlines mid-move).
 - PID derivative filters: the error's change over the gap, the filter pole over n·T
   (the mean slope, not n times it; kd is 0 in the shipped gains).
 - split and gain schedule: no memory of time (the split is a function of this cycle's

@@ -15,6 +15,7 @@ Forms of f (ẽ ≥ 0, f = 0 for ẽ > eps_th unless ``constant``):
   its energy against.
 
 ``split`` is on the hot path: floats and ``math`` only, every constant precomputed.
+It has no state and no notion of time: after skipped deadlines it splits as ever.
 """
 
 from __future__ import annotations
