@@ -156,26 +156,28 @@ def _enable_pushing(m: RawMaster, now: Now | None, permille: int) -> int:
     return syncs
 
 
-@pytest.mark.parametrize("gap", [5, 20, 60])
+@pytest.mark.parametrize(("gap", "permille"), [(5, 600), (20, 600), (60, 600), (2000, 0)])
 def test_a_sync_after_a_stall_finds_the_plant_where_one_period_syncs_would(
-    masters: tuple[RawMaster, RawMaster, Now], gap: int
+    masters: tuple[RawMaster, RawMaster, Now], gap: int, permille: int
 ) -> None:
     """One SYNC after ``gap`` periods of silence = ``gap`` SYNCs one period apart with no
-    new RPDO: the plant stepped once per period under the last torques, bit for bit."""
+    new RPDO: the plant stepped once per period under the last torques, bit for bit (at
+    rest under zero torque the steps that change nothing are skipped: the same result)."""
     stalled, stepped, now = masters
-    k = _enable_pushing(stalled, now, 600)
-    assert _enable_pushing(stepped, None, 600) == k
+    k = _enable_pushing(stalled, now, permille)
+    assert _enable_pushing(stepped, None, permille) == k
     now.t_s = k * PERIOD_S
     stalled.sync()
     stepped.sync()  # the last RPDOs act from here on
     k += 1
-    assert stalled.sim.drives[0].torque_nm > 0.1
+    assert stalled.sim.drives[0].torque_nm == pytest.approx(permille / 4000)
     now.t_s = (k - 1 + gap) * PERIOD_S
     stalled.sync()
     for _ in range(gap):
         stepped.sync()
-    assert stalled.sim.cart.x_m != X0_M  # it moved
+    assert (stalled.sim.cart.x_m != X0_M) == (permille != 0)  # it moved
     assert _state(stalled.sim.cart) == _state(stepped.sim.cart)
+    assert stalled.sim.cart.time_s == stepped.sim.cart.time_s
     assert stalled.sim.clock.time_ns == stepped.sim.clock.time_ns
     assert stalled.sim.skipped_periods == gap - 1
 
@@ -200,6 +202,7 @@ def test_a_stall_beyond_the_heartbeat_timeout_quick_stops_the_drives_within_it(
     for _ in range(200):
         stepped.sync()
     assert _state(stalled.sim.cart) == _state(stepped.sim.cart)
+    assert stalled.sim.cart.time_s == stepped.sim.cart.time_s
 
 
 def test_the_wall_clock_source_advances_by_whole_periods_and_never_runs_ahead() -> None:

@@ -205,6 +205,12 @@ class Cart:
         if self.params.noise_std_counts > 0.0:
             self._draw_noise()
 
+    def state(self) -> tuple[float, ...]:
+        """Everything a step reads or writes of the plant (not the time): if one step with
+        some torques leaves it unchanged, so does every further step with them."""
+        return (self.x_m, self.v_m_s, self.y_a_m, self.y_b_m, self.w_a_m_s, self.w_b_m_s,
+                self._fa, self._fb, self.unconverged_substeps)  # fmt: skip
+
     def gaps_m(self) -> tuple[float, float]:
         """Gaps g_a, g_b = y_i − x (m); each motor drives the cart only when |g| > δ."""
         return (self.y_a_m - self.x_m, self.y_b_m - self.x_m)

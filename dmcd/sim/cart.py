@@ -348,10 +348,22 @@ class SimulatedCart:
         a, b = self.drives
         cart = self.cart
         clock = self.clock
+        period = clock.period_s
         self.skipped_periods += periods
+        # a plant at a fixed point of its step (at rest, stuck or torque off; no encoder
+        # noise) stays there under the same torques: its steps are skipped, exactly, so
+        # that a long stall (a daemon stopped with Ctrl-Z) catches up in little time
+        noiseless = cart.params.noise_std_counts == 0.0
+        fixed: tuple[float, float] | None = None  # the torques the plant is fixed under
         for _ in range(periods):
             clock.advance()
-            cart.step(a.torque_nm, b.torque_nm, clock.period_s)
+            torques = (a.torque_nm, b.torque_nm)
+            if torques == fixed:
+                cart.time_s += period
+            else:
+                before = cart.state() if noiseless else None
+                cart.step(torques[0], torques[1], period)
+                fixed = torques if before == cart.state() else None
             counts_a, counts_b = cart.encoder_counts()
             a.latch_and_transmit(-1, counts_a, cart.w_a_m_s)
             b.latch_and_transmit(-1, counts_b, cart.w_b_m_s)
