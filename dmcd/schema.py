@@ -50,14 +50,16 @@ class DrivesConfig:
 
     ``bus``: ``virtual`` (simulated EPOS3 drives on a python-can virtual bus, in process),
     ``direct`` (the plant in memory, no bus), ``socketcan`` (the real drives on
-    ``channel``, for ``dmcd run``). ``mode``: CiA 402 cyclic synchronous torque
+    ``channel``, for ``dmcd run``), ``udp_multicast`` (drives in another process,
+    ``dmcd sim-drives``, on the IPv4 multicast group ``channel``; only inside a private
+    network namespace: ``dmcd.runtime.multicast``). ``mode``: CiA 402 cyclic synchronous torque
     (``cst``, 0x6071 in ‰ of the rated torque) or maxon's current mode (``current``,
     0x2030 in mA through ``torque_constant_nm_per_a``).
     """
 
-    bus: Literal["virtual", "direct", "socketcan", "remote"] = "virtual"
-    # socketcan: the interface (brought up at 1 Mbit/s by the system); remote: the URL of
-    # a python-can-remote server, e.g. ws://127.0.0.1:54701/
+    bus: Literal["virtual", "direct", "socketcan", "udp_multicast"] = "virtual"
+    # socketcan: the interface (brought up at 1 Mbit/s by the system); udp_multicast: the
+    # IPv4 multicast group the master and `dmcd sim-drives` share, e.g. 239.74.163.2
     channel: str = "can0"
     rx_timeout_s: float = 4e-4  # a real bus: how long a cycle waits for both TPDOs
     # cycles in a row without both TPDOs (the last torques are repeated) before a fault
@@ -88,8 +90,7 @@ class DrivesConfig:
         _positive("torque_constant_nm_per_a", self.torque_constant_nm_per_a, "N·m/A")
         _positive("sdo_timeout_s", self.sdo_timeout_s, "s")
         _positive("rx_timeout_s", self.rx_timeout_s, "s")
-        if not (isinstance(self.channel, str) and self.channel):
-            raise ConfigError(f"channel must name a CAN interface, got {self.channel!r}")
+        self._check_channel()
         ids = (*self.node_ids, self.master_node_id)
         if not all(isinstance(i, int) and 1 <= i <= 127 for i in ids) or len(set(ids)) != 3:
             raise ConfigError(
@@ -132,6 +133,26 @@ class DrivesConfig:
                 "torque_delay_cycles must be 1 on a CAN bus (a synchronous RPDO acts at the "
                 f"next SYNC), got {self.torque_delay_cycles!r}; it applies to bus: direct"
             )
+
+    def _check_channel(self) -> None:
+        """``channel`` as ``bus`` reads it (virtual and direct ignore it)."""
+        channel = self.channel
+        if self.bus == "udp_multicast":
+            from dmcd.runtime.multicast import check_group
+
+            reason = check_group(channel) if isinstance(channel, str) else "must be a string"
+            if reason:
+                raise ConfigError(f"channel {reason} (drives.bus is udp_multicast)")
+        elif self.bus == "socketcan":
+            # a Linux interface name: printable, no '/' and no white space
+            if not (isinstance(channel, str) and channel and channel.isprintable()
+                    and not any(c in channel for c in "/ \t")):  # fmt: skip
+                raise ConfigError(
+                    "channel must name a CAN interface (e.g. can0: no '/' or spaces) for "
+                    f"drives.bus socketcan, got {channel!r}"
+                )
+        elif not (isinstance(channel, str) and channel):
+            raise ConfigError(f"channel must be a non-empty string, got {channel!r}")
 
     def units(self) -> Units:
         return Units(

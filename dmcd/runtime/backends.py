@@ -131,7 +131,7 @@ def open_backend(
     if d.bus == "direct":
         direct = DirectDrives(config.plant, x0_m, period, d.torque_delay_cycles)
         return Backend(direct, direct.cart, stack)
-    if d.bus in ("socketcan", "remote"):
+    if d.bus in ("socketcan", "udp_multicast"):
         return _open_real_bus(config, stack, canlog, progress)
     try:
         # no trailing digits: python-can's log writers read those as a channel number
@@ -166,20 +166,27 @@ def _open_real_bus(
     canlog: str | None,
     progress: Callable[[str], None] | None,
 ) -> Backend:
-    """The real drives on socketcan (the cart PC), or drives across processes (remote)."""
+    """The real drives on socketcan (the cart PC), or drives in another process on
+    udp_multicast (``dmcd sim-drives``; only inside a private network namespace, where its
+    datagrams cannot reach the machine's network: ``dmcd.runtime.multicast``)."""
     d = config.drives
     try:
-        try:
-            bus = can.Bus(interface=d.bus, channel=d.channel)
-        except (OSError, can.CanError, ImportError) as exc:
-            hint = (
-                f"is it up? ip link set {d.channel} up type can bitrate 1000000"
-                if d.bus == "socketcan"
-                else "is the python-can-remote server running?"
-            )
-            raise DriveSetupError(
-                f"cannot open {d.bus} interface {d.channel!r}: {exc} ({hint})"
-            ) from exc
+        bus: can.BusABC
+        if d.bus == "udp_multicast":
+            from dmcd.runtime.multicast import MulticastRefused, open_multicast_bus
+
+            try:
+                bus = open_multicast_bus(d.channel)
+            except MulticastRefused as exc:
+                raise DriveSetupError(f"cannot open drives.bus udp_multicast: {exc}") from exc
+        else:
+            try:
+                bus = can.Bus(interface=d.bus, channel=d.channel)
+            except (OSError, can.CanError, ImportError) as exc:
+                raise DriveSetupError(
+                    f"cannot open {d.bus} interface {d.channel!r}: {exc} (is it up? ip link "
+                    f"set {d.channel} up type can bitrate 1000000)"
+                ) from exc
         stack.callback(bus.shutdown)
         logger = open_log(canlog, stack)
         configure_over_sdo(bus, None, config, logger, progress)
