@@ -38,6 +38,7 @@ from __future__ import annotations
 import ctypes
 import fcntl
 import ipaddress
+import select
 import socket
 import struct
 import time
@@ -57,6 +58,8 @@ HOP_LIMIT = 0
 _SIOCGIFFLAGS = 0x8913  # linux/sockios.h
 _IFF_UP = 0x1  # linux/if.h
 _SO_ATTACH_FILTER = 26  # asm-generic/socket.h
+_SO_TIMESTAMPNS = 35  # asm-generic/socket.h: the receive time as a struct timespec
+_TIMESPEC = struct.Struct("@ll")
 
 NAMESPACE_HINT = (
     "run the master and the drives inside a private network namespace: ip netns add NAME; "
@@ -159,7 +162,10 @@ class IsolatedMulticastBus(UdpMulticastBus):
             tx.bind(("", 0))  # a port of its own: how this bus knows its frames
             tx.setblocking(False)
             self._own_port = int(tx.getsockname()[1])
-            rx = self._multicast._socket
+            rx = self._rx = self._multicast._socket
+            rx.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            rx.setblocking(False)
+            self._ancillary_size = socket.CMSG_SPACE(_TIMESPEC.size)
             fprog, self._bpf = _own_port_filter(self._own_port)
             try:
                 rx.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, fprog)
@@ -182,29 +188,57 @@ class IsolatedMulticastBus(UdpMulticastBus):
         except OSError as exc:
             raise can.CanOperationError(f"udp_multicast send failed: {exc}") from exc
 
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        deadline = None if timeout is None else time.monotonic() + timeout
-        recv = self._multicast.recv
-        wait = timeout
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """The next frame of another bus, or None after ``timeout`` s (None: wait forever).
+
+        Direct, not through ``BusABC.recv``: one non-blocking ``recvmsg`` first (the cycle
+        drains the bus with timeout 0: no ``select`` then), ``select`` only to wait.
+        """
+        sock = self._rx
+        if timeout is None or timeout > 0.0:
+            deadline = None if timeout is None else time.monotonic() + timeout
+        else:
+            deadline = 0.0
         while True:
-            got = recv(wait)  # raises can.CanOperationError if the socket fails
-            if got is None:
-                return None, False
-            data, sender, stamp = got
-            if sender[1] == self._own_port:  # no kernel filter: drop our own here
-                self.own_frames_dropped += 1
-                if deadline is not None:
-                    wait = max(0.0, deadline - time.monotonic())
-                continue
             try:
-                msg = unpack_message(data, replace={"timestamp": stamp}, check=True)
-            except Exception as exc:
-                raise can.CanOperationError("could not unpack a received frame") from exc
-            if msg.is_fd:
-                if deadline is not None:
-                    wait = max(0.0, deadline - time.monotonic())
+                data, ancillary, _, sender = sock.recvmsg(4096, self._ancillary_size)
+            except BlockingIOError:
+                if deadline == 0.0:
+                    return None
+                wait = None if deadline is None else deadline - time.monotonic()
+                if wait is not None and wait <= 0.0:
+                    return None
+                try:
+                    ready, _, _ = select.select((sock,), (), (), wait)
+                except (OSError, ValueError) as exc:  # closed, or the interface went away
+                    raise can.CanOperationError(f"udp_multicast receive failed: {exc}") from exc
+                if not ready:
+                    return None
                 continue
-            return msg, False
+            except OSError as exc:
+                raise can.CanOperationError(f"udp_multicast receive failed: {exc}") from exc
+            if sender[1] == self._own_port:  # no kernel filter here: drop our own frames
+                self.own_frames_dropped += 1
+                continue
+            msg = self._decode(data, ancillary)
+            if msg is not None and (self._filters is None or self._matches_filters(msg)):
+                return msg
+
+    def _decode(self, data: bytes, ancillary: list[tuple[int, int, bytes]]) -> can.Message | None:
+        """python-can's msgpack frame; the kernel's receive time as its timestamp."""
+        stamp = time.time()
+        for level, kind, value in ancillary:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS:
+                seconds, nanoseconds = _TIMESPEC.unpack_from(value)
+                stamp = seconds + nanoseconds * 1e-9
+        try:
+            msg = unpack_message(data, replace={"timestamp": stamp}, check=True)
+        except Exception as exc:  # a frame no bus of ours sent: say so, never decode it
+            raise can.CanOperationError(f"udp_multicast: not a python-can frame: {exc}") from exc
+        return None if msg.is_fd else msg  # classical CAN only, as python-can's fd=False
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.recv(timeout), True
 
     def shutdown(self) -> None:
         super().shutdown()
