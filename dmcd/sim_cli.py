@@ -2,10 +2,12 @@
 
 On python-can's ``udp_multicast`` (``--bus udp_multicast --channel GROUP``, an IPv4
 multicast group; opened only inside a private network namespace, see
-``dmcd.runtime.multicast``) the drives outlive the master, as real drives do: the master's
-SYNCs drive their clock; when SYNCs stop, wall-clock periods go on
-(``SimulatedCart.idle_tick``), so the plant moves on under the last torques and a dead
-master's heartbeat is missed, and 0x6007 takes the torque off.
+``dmcd.runtime.multicast``) the drives outlive the master, as real drives do. Their time
+is the wall clock (``SimulatedCart(time_source=WALL_CLOCK)``): each SYNC advances the
+plant and the drives by the whole periods elapsed since the last advance, and while the
+master is silent (no SYNC for two periods: stalled, or dead) ``idle_tick`` does the same
+every period. So the cart rolls on under the last torques through a stall of the master,
+and a dead master's heartbeat is missed and 0x6007 takes the torque off.
 
 One JSON line per event on stdout (``event``, ``wall`` = time.time()): ``ready``;
 ``emcy`` for each EMCY a drive sends (``node``, ``code``, and the delay since the last
@@ -58,6 +60,7 @@ def run_sim_drives(args: argparse.Namespace) -> int:
     from dmcd.runtime import rt
     from dmcd.runtime.multicast import check_group, open_multicast_bus
     from dmcd.sim import SimDriveConfig, SimulatedCart
+    from dmcd.sim.cart import WALL_CLOCK
     from dmcd.simulate_cli import load_config
 
     reason = check_group(args.channel)
@@ -78,6 +81,7 @@ def run_sim_drives(args: argparse.Namespace) -> int:
         bus, config.plant, args.x0, period, tuple(d.node_ids),  # type: ignore[arg-type]
         SimDriveConfig(rated_torque_nm=d.rated_torque_nm,
                        torque_constant_nm_per_a=d.torque_constant_nm_per_a),
+        time_source=WALL_CLOCK,  # each SYNC and idle tick advances by the time elapsed
     )  # fmt: skip
     last_frame_wall = last_heartbeat_wall = time.time()  # kernel receive times (wall clock)
     sent_emcy: list[tuple[float, int, bytes]] = []
@@ -119,9 +123,9 @@ def run_sim_drives(args: argparse.Namespace) -> int:
                     last_heartbeat_wall = msg.timestamp
                 if sim.clock.syncs != syncs or msg.arbitration_id == master_heartbeat_cob:
                     next_idle = now + 2 * period
-            while now >= next_idle:  # the master is silent: time goes on by the wall clock
-                sim.idle_tick()
-                next_idle += period
+            if now >= next_idle:  # the master is silent: time goes on by the wall clock
+                sim.idle_tick()  # the periods elapsed up to now
+                next_idle = now + period
             while sent_emcy:
                 wall, node, data = sent_emcy.pop(0)
                 emit("emcy", node=node, code=int.from_bytes(data[:2], "little"),
@@ -144,7 +148,8 @@ def run_sim_drives(args: argparse.Namespace) -> int:
                 state_asked = False
                 cart = sim.cart
                 emit("state", x_m=cart.x_m, v_m_s=cart.v_m_s, sim_time_s=sim.clock.time_s,
-                     syncs=sim.clock.syncs, torques_nm=[dr.torque_nm for dr in sim.drives],
+                     syncs=sim.clock.syncs, skipped_periods=sim.skipped_periods,
+                     torques_nm=[dr.torque_nm for dr in sim.drives],
                      states=[dr.state.name for dr in sim.drives],
                      unknown_frames=sim.unknown_frames, malformed_frames=sim.malformed_frames,
                      handler_errors=sim.handler_errors)  # fmt: skip

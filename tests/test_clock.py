@@ -165,17 +165,27 @@ def test_a_cycle_ending_exactly_on_the_next_deadline_is_not_an_overrun() -> None
     assert (timing.k, timing.skipped, timing.jitter_ns) == (1, 0, 0)
 
 
-def test_a_late_wake_up_runs_late_once_then_skips() -> None:
+def test_a_wake_up_periods_late_runs_the_last_deadline_passed() -> None:
+    """Stopped or descheduled in its sleep (SIGSTOP, the host): the cycle that runs is the
+    one of the last deadline passed, those before it skipped, so that t = k·T is never a
+    period behind (the core integrates over the skipped periods; with t of the first
+    deadline it would take 40 ms of motion for one period's: a velocity spike)."""
     fake = FakeTime()
     clock = fake_clock(fake)
     clock.start()
     fake.latency_ns = 1_500_000  # woken 1.5 periods late
     first = clock.wait_next()
-    assert (first.k, first.jitter_ns) == (0, 1_500_000)
+    assert (first.k, first.skipped, first.jitter_ns) == (1, 1, 500_000)
     fake.latency_ns = 0
     fake.compute(100_000)
     second = clock.wait_next()
-    assert (second.k, second.skipped, second.jitter_ns) == (2, 1, 0)
+    assert (second.k, second.skipped, second.jitter_ns) == (2, 0, 0)
+    fake.latency_ns = 40_000_000 + 30_000  # a 40 ms stall in the sleep
+    third = clock.wait_next()
+    assert (third.k, third.skipped, third.jitter_ns) == (43, 40, 30_000)
+    fake.latency_ns = T_NS - 1  # under a period late: an ordinary jitter
+    fourth = clock.wait_next()
+    assert (fourth.k, fourth.skipped, fourth.jitter_ns) == (44, 0, T_NS - 1)
 
 
 def test_start_puts_cycle_0_one_period_ahead_and_is_required() -> None:

@@ -1,21 +1,32 @@
-"""Across processes: the simulated drives (``dmcd sim-drives``) outlive a killed master.
+"""Across processes at 1 kHz: ``dmcd run`` and ``dmcd sim-drives`` on udp_multicast.
 
-A python-can-remote server on loopback carries the bus between the server, the simulated
-drives, and a master: ``dmcd run`` itself, killed with SIGKILL in the middle of a move, and
-a scripted master that holds a torque through the normal cycle. The drives must see the
-master's heartbeat vanish and take the torque off within the configured heartbeat timeout.
+Each test makes a private network namespace (``tests/netns.py``: loopback only, multicast
+on, the route 224.0.0.0/4 dev lo) and runs every process that opens the bus inside it,
+so that no datagram can reach a network; the namespace is deleted at the end.
 
-The remote bus relays every frame through a Python websocket server: a SYNC → TPDO round
-trip takes 0.55 ms (median; p99 1.0 ms, p99.9 2–4 ms, max 10 ms on the 2-core CI VM), so
-``dmcd run`` runs here at 2 ms and tolerates feedback stalls of up to 50 ms
-(``drives.max_missed_feedback=25``); the default gains are stable at 2 ms.
+The cross-process configuration (``CROSS``), and why:
+
+- the default period (1 ms) and gains;
+- the master's heartbeat every 20 ms, the drives' consumer timeout 200 ms: a stall of the
+  master (40 ms here) plus one heartbeat period plus a stall of this VM's own (up to
+  65 ms seen by ``bench/bench_floor.py``) is 125 ms, well inside; a dead master's torque
+  goes off 200 ms after its last heartbeat;
+- ``drives.max_missed_feedback=50``: the drives' process, descheduled by the host for up
+  to 50 ms, costs repeated torques rather than a fault (they answer within 0.4 ms,
+  ``drives.rx_timeout_s``, otherwise);
+- ``supervisor.overrun_skipped=400``: five stalls of 40 ms skip 200 deadlines, two of
+  them within any 1000 cycles; the overrun fault at its default threshold is the
+  daemon's tests' (``test_daemon``, ``test_faults``), here the stalls are the point.
+
+The drives' true cart position is read from ``dmcd sim-drives`` itself: SIGUSR1 makes it
+print a ``state`` line (JSON, stdout).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -25,164 +36,266 @@ from typing import Any
 
 import pytest
 
+from tests.netns import GROUP, NetNs, netns  # noqa: F401 - netns is a fixture
 from tests.test_daemon import Rpc
 
-pytest.importorskip("can_remote")
-
-TIMEOUT_S = 0.5  # drives.heartbeat_timeout_ms
-MASTER = """
-import sys, time
-from dmcd.config import apply_overrides
-from dmcd.runtime.backends import open_backend
-from dmcd.schema import Config
-config = apply_overrides(Config(), ["drives.bus=remote", "drives.channel=" + sys.argv[1],
-                                    "drives.rx_timeout_s=0.002"])
-backend = open_backend(config, 0.0)
-drives = backend.bus
-print("enabled" if drives.enabled else "not enabled", flush=True)
-k = 0
-while True:
-    drives.sync(k * 1e-3)
-    drives.command(0.03, 0.01)  # an in-step torque the drives hold until told otherwise
-    k += 1
-    time.sleep(0.002)
-"""
+TOLERANCE_M = 3e-6
+HEARTBEAT_MS = 20  # drives.master_heartbeat_ms
+TIMEOUT_MS = 200  # drives.heartbeat_timeout_ms: the drives' consumer timeout
+CROSS = [
+    "drives.bus=udp_multicast", f"drives.channel={GROUP}",
+    f"drives.master_heartbeat_ms={HEARTBEAT_MS}", f"drives.heartbeat_timeout_ms={TIMEOUT_MS}",
+    "drives.max_missed_feedback=50", "supervisor.overrun_skipped=400",
+]  # fmt: skip
+SETS = [arg for setting in CROSS for arg in ("--set", setting)]
+STALLS = 5
+STALL_S = 0.040
+EMCY_HEARTBEAT = 0x8130
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+def env() -> dict[str, str]:
+    root = str(Path(__file__).resolve().parent.parent)
+    return {**os.environ, "PYTHONPATH": root, "PYTHONUNBUFFERED": "1"}
 
 
-def events(proc: subprocess.Popen[str], until: str, timeout_s: float) -> list[dict[str, Any]]:
-    """JSON events of ``dmcd sim-drives`` up to ``until`` (bounded)."""
-    assert proc.stdout is not None
-    out: list[dict[str, Any]] = []
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        doc = json.loads(line)
-        out.append(doc)
-        if doc["event"] == until:
-            return out
-    raise AssertionError(f"no {until!r} event within {timeout_s} s: {out}")
+class SimDrives:
+    """``dmcd sim-drives`` in the namespace; its JSON events read with a bound."""
+
+    def __init__(self, ns: NetNs, tmp: Path) -> None:
+        self.err = tmp / "sim-drives.err"
+        self.proc = subprocess.Popen(
+            ns.command([sys.executable, "-m", "dmcd.cli", "sim-drives", "--channel", GROUP,
+                        "--fifo-priority", "70", *SETS]),
+            stdout=subprocess.PIPE, stderr=self.err.open("w"), text=True, env=env(),
+        )  # fmt: skip
+        self.seen: list[dict[str, Any]] = []
+
+    def until(self, event: str, timeout_s: float, count: int = 1) -> list[dict[str, Any]]:
+        """Events up to the ``count``-th ``event`` (bounded: a readline blocks only while
+        the process lives, and it prints at least a line per state request)."""
+        stdout = self.proc.stdout
+        assert stdout is not None
+        out: list[dict[str, Any]] = []
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            line = stdout.readline()
+            if not line:
+                break
+            doc = json.loads(line)
+            out.append(doc)
+            self.seen.append(doc)
+            if sum(e["event"] == event for e in out) >= count:
+                return out
+        raise AssertionError(f"no {event!r} within {timeout_s} s: {out}; {self.err.read_text()}")
+
+    def state(self) -> dict[str, Any]:
+        """The drives' state now: the true cart position ``x_m``, speed, sim time."""
+        self.proc.send_signal(signal.SIGUSR1)
+        return self.until("state", 5.0)[-1]
+
+
+def start_daemon(ns: NetNs, tmp: Path) -> tuple[subprocess.Popen[bytes], Path, Path]:
+    path = tmp / "dmcd.sock"
+    err = tmp / "dmcd-run.err"
+    proc = subprocess.Popen(
+        ns.command([sys.executable, "-m", "dmcd.cli", "run", "--socket", str(path), *SETS]),
+        stdout=subprocess.DEVNULL, stderr=err.open("w"), env=env(),
+    )  # fmt: skip
+    deadline = time.monotonic() + 30.0
+    while not path.exists():
+        assert proc.poll() is None, f"dmcd run ended: {err.read_text()[-3000:]}"
+        assert time.monotonic() < deadline, "dmcd run did not open its socket in 30 s"
+        time.sleep(0.05)
+    return proc, path, err
 
 
 def reap(*procs: subprocess.Popen[Any] | None) -> None:
-    """Kill what still runs, wait for it, close its pipes."""
+    """Kill what still runs (a stopped process too), wait for it, close its pipes."""
     for proc in procs:
         if proc is None:
             continue
         if proc.poll() is None:
             proc.kill()
         proc.wait(timeout=10)
-        for stream in (proc.stdout, proc.stderr):
-            if stream is not None:
-                stream.close()
+        if proc.stdout is not None:
+            proc.stdout.close()
 
 
 @pytest.fixture
-def bus_url() -> Iterator[str]:
-    port = free_port()
-    server = subprocess.Popen(
-        [sys.executable, "-m", "can_remote", "-i", "virtual", "-c", "0", "-H", "127.0.0.1",
-         "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+def sim(netns: NetNs, tmp_path: Path) -> Iterator[SimDrives]:  # noqa: F811 - the fixture
+    drives = SimDrives(netns, tmp_path)
     try:
-        deadline = time.monotonic() + 15
-        while True:
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            assert time.monotonic() < deadline, "python-can-remote did not start"
-            time.sleep(0.05)
-        yield f"ws://127.0.0.1:{port}/"
+        drives.until("ready", 20.0)
+        yield drives
     finally:
-        server.kill()
-        server.wait(timeout=10)
+        reap(drives.proc)
 
 
-def test_drives_take_the_torque_off_when_the_master_is_killed(bus_url: str) -> None:
-    sim = subprocess.Popen(
-        [sys.executable, "-m", "dmcd.cli", "sim-drives", "--channel", bus_url],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-    )  # fmt: skip
-    master = None
-    try:
-        events(sim, "ready", 20)
-        master = subprocess.Popen(
-            [sys.executable, "-c", MASTER, bus_url],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        )  # fmt: skip
-        assert master.stdout is not None
-        assert master.stdout.readline().strip() == "enabled"
-        time.sleep(1.0)  # the master cycles, the drives hold its torque
-        master.send_signal(signal.SIGKILL)
-        master.wait(timeout=10)
-        got = events(sim, "torque_zero", 10)
-        lost = next(e for e in got if e["event"] == "heartbeat_lost")
-        zero = got[-1]
-        # within the consumer timeout of the last frame the drives saw, plus one heartbeat
-        # period of slack for the drives' own poll
-        assert 0.0 < lost["after_last_master_frame_s"] <= TIMEOUT_S + 0.1
-        assert zero["after_last_master_frame_s"] <= TIMEOUT_S + 0.1
-        assert all(state != "OPERATION_ENABLED" for state in zero["states"])
-    finally:
-        reap(master, sim)
-
-
-def test_dmcd_run_killed_mid_move_leaves_the_drives_without_torque(
-    bus_url: str, tmp_path: Path
+def test_a_move_settles_and_stalls_of_the_master_keep_the_cart_rolling(
+    netns: NetNs,  # noqa: F811 - the fixture
+    sim: SimDrives,
+    tmp_path: Path,
 ) -> None:
-    period = ["--set", "period_s=0.002"]
-    sim = subprocess.Popen(
-        [sys.executable, "-m", "dmcd.cli", "sim-drives", "--channel", bus_url, *period],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-    )  # fmt: skip
-    path = tmp_path / "dmcd.sock"
-    daemon = None
+    daemon, path, err = start_daemon(netns, tmp_path)
+    rpc = Rpc(path)
     try:
-        events(sim, "ready", 20)
-        daemon = subprocess.Popen(
-            [sys.executable, "-m", "dmcd.cli", "run", "--socket", str(path), *period,
-             "--set", "drives.bus=remote", "--set", f"drives.channel={bus_url}",
-             "--set", "drives.rx_timeout_s=0.0018", "--set", "drives.max_missed_feedback=25"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-        )  # fmt: skip
-        deadline = time.monotonic() + 30.0
-        while not path.exists():
-            assert daemon.poll() is None, daemon.stderr.read().decode() if daemon.stderr else ""
-            assert time.monotonic() < deadline, "dmcd run did not open its socket in 30 s"
-            time.sleep(0.05)
+        status = rpc.call("status")["result"]
+        assert status["state"] == "holding", status
+        assert [d["state"] for d in status["drives"]] == ["OPERATION_ENABLED"] * 2
+        # (a) a move, settled: the drives' true position within 3 µm
+        move = rpc.call("move", position=0.05)["result"]
+        assert 4.0 < move["duration"] < 4.5  # the Figure 3 limits over 5 cm
+        rpc.sock.settimeout(40.0)
+        assert "result" in rpc.call("wait", until="settled", timeout=30)
+        true = sim.state()
+        print(f"move to 0.05 m settled: true position {true['x_m'] - 0.05:+.2e} m off")
+        assert abs(true["x_m"] - 0.05) <= TOLERANCE_M, true
+        # (b) back, with five stalls of the master mid-move: SIGSTOP, 40 ms, SIGCONT
+        skipped0 = rpc.call("status")["result"]["cycle"]["skipped"]
+        move = rpc.call("move", position=0.0)["result"]
+        stalls = []
+        for i in range(STALLS):
+            time.sleep(0.6 if i else 0.8)  # 0.8 s in: accelerating; the last at 3.2 s
+            daemon.send_signal(signal.SIGSTOP)
+            try:
+                before = sim.state()
+                time.sleep(STALL_S)
+                after = sim.state()
+            finally:
+                daemon.send_signal(signal.SIGCONT)
+            stalls.append((before, after))
+        status = rpc.call("status")["result"]
+        assert status["fault"] is None and status["state"] == "moving", status
+        assert status["cycle"]["skipped"] - skipped0 >= STALLS * 35  # the stalls skipped
+        assert "result" in rpc.call("wait", until="settled", timeout=30)
+        status = rpc.call("status")["result"]
+        true = sim.state()
+    finally:
+        rpc.close()
+        daemon.send_signal(signal.SIGCONT)
+        daemon.send_signal(signal.SIGTERM)
+        code = daemon.wait(timeout=15)
+    for before, after in stalls:
+        # no SYNC came (one already queued at the SIGSTOP may), yet the cart rolled on:
+        # the drives' clock is the wall clock, the plant moved under the last torques
+        assert after["syncs"] - before["syncs"] <= 1, (before, after)
+        dt = after["sim_time_s"] - before["sim_time_s"]
+        assert dt >= 0.5 * STALL_S, (before, after)
+        assert after["x_m"] - before["x_m"] <= -0.5 * abs(before["v_m_s"]) * dt, (before, after)
+        assert before["v_m_s"] < -1e-3  # mid-move, towards 0
+    rolled = [f"{(b['x_m'] - a['x_m']) * 1e3:.2f} mm in {(a['sim_time_s'] - b['sim_time_s']) * 1e3:.0f} ms"
+              for b, a in stalls]  # fmt: skip
+    print(f"stalls: {STALLS} x {STALL_S * 1e3:.0f} ms, the cart rolled {rolled}; skipped "
+          f"{status['cycle']['skipped'] - skipped0}; settled {true['x_m']:+.2e} m off")
+    assert status["fault"] is None and status["settled"], status
+    assert abs(true["x_m"]) <= TOLERANCE_M, true
+    assert code == 0, err.read_text()[-3000:]
+
+
+def test_dmcd_run_killed_mid_move_the_drives_take_the_torque_off(
+    netns: NetNs,  # noqa: F811 - the fixture
+    sim: SimDrives,
+    tmp_path: Path,
+) -> None:
+    daemon, path, err = start_daemon(netns, tmp_path)
+    try:
         rpc = Rpc(path)
         try:
             assert rpc.call("status")["result"]["state"] == "holding"
-            move = rpc.call("move", position=0.05)["result"]
-            assert move["duration"] > 3.0
-            time.sleep(1.5)  # well into the move: cruising
+            assert rpc.call("move", position=0.05)["result"]["duration"] > 4.0
+            time.sleep(1.5)  # well into the move
             status = rpc.call("status")["result"]
-            assert status["state"] == "moving", status  # mid-move: the reference moves
-            assert 0.0 < status["reference"] < 0.05, status
+            assert status["state"] == "moving" and 0.0 < status["reference"] < 0.05, status
         finally:
             rpc.close()
         daemon.send_signal(signal.SIGKILL)
         killed = time.time()
         daemon.wait(timeout=10)
-        got = events(sim, "torque_zero", 10)
-        lost = next(e for e in got if e["event"] == "heartbeat_lost")
-        zero = got[-1]
-        print(
-            f"dmcd run SIGKILLed mid-move: heartbeat loss seen "
-            f"{lost['after_last_master_frame_s']:.3f} s, torque zero "
-            f"{zero['after_last_master_frame_s']:.3f} s after the master's last frame "
-            f"({zero['wall'] - killed:.3f} s after the kill; timeout {TIMEOUT_S} s)"
-        )
-        assert 0.0 < lost["after_last_master_frame_s"] <= TIMEOUT_S + 0.1
-        assert zero["after_last_master_frame_s"] <= TIMEOUT_S + 0.1
-        assert zero["wall"] - killed <= TIMEOUT_S + 0.2
-        assert all(state != "OPERATION_ENABLED" for state in zero["states"])
+        got = sim.until("emcy", 10.0, count=2)
     finally:
-        reap(daemon, sim)
+        reap(daemon)
+    emcys = [e for e in got if e["event"] == "emcy"]
+    assert sorted(e["node"] for e in emcys) == [1, 2]
+    assert all(e["code"] == EMCY_HEARTBEAT for e in emcys), emcys
+    timeout_s = TIMEOUT_MS / 1000
+    for e in emcys:
+        # the consumer counts from the master's last heartbeat: never before the timeout,
+        # and within a few periods after it (the drives' clock ticks by the period)
+        assert timeout_s - 0.002 <= e["after_last_master_heartbeat_s"] <= timeout_s + 0.1, e
+        # the last frame (a SYNC or RPDO) came up to one heartbeat period after it
+        assert (timeout_s - HEARTBEAT_MS / 1000 - 0.002 <= e["after_last_master_frame_s"]
+                <= timeout_s + 0.1), e  # fmt: skip
+    zero = sim.until("torque_zero", 10.0)[-1]
+    assert all(state != "OPERATION_ENABLED" for state in zero["states"]), zero
+    end = sim.state()
+    delays = ", ".join(f"node {e['node']}: {e['after_last_master_frame_s'] * 1e3:.1f} ms after "
+                       f"the last frame, {e['after_last_master_heartbeat_s'] * 1e3:.1f} ms after "
+                       "the last heartbeat" for e in emcys)  # fmt: skip
+    print(f"dmcd run SIGKILLed mid-move: EMCY 0x8130 {delays} (consumer timeout "
+          f"{TIMEOUT_MS} ms, heartbeat every {HEARTBEAT_MS} ms); torque zero "
+          f"{(zero['wall'] - killed) * 1e3:.0f} ms after the kill; cart at rest "
+          f"{end['x_m'] * 1e3:.2f} mm, {end['v_m_s'] * 1e3:.3f} mm/s ({err.name})")
+
+
+def test_udp_multicast_is_refused_where_another_interface_is_up(
+    netns: NetNs,  # noqa: F811 - the fixture
+    tmp_path: Path,
+) -> None:
+    """A veth pair up in the namespace: both sides refuse to open the bus, and say why."""
+    netns.ip("link", "add", "v0", "type", "veth", "peer", "name", "v1")
+    netns.ip("link", "set", "v0", "up")
+    sim = subprocess.run(
+        netns.command([sys.executable, "-m", "dmcd.cli", "sim-drives", "--channel", GROUP]),
+        capture_output=True, text=True, timeout=60, env=env(),
+    )  # fmt: skip
+    assert sim.returncode != 0 and not sim.stdout
+    assert "udp_multicast refused: v0 is up in this network namespace" in sim.stderr
+    run = subprocess.run(
+        netns.command([sys.executable, "-m", "dmcd.cli", "run", "--socket",
+                       str(tmp_path / "dmcd.sock"), *SETS]),
+        capture_output=True, text=True, timeout=60, env=env(),
+    )  # fmt: skip
+    assert run.returncode != 0
+    assert "cannot open drives.bus udp_multicast: udp_multicast refused: v0 is up" in run.stderr
+
+
+BUS_CHECK = """
+import time, can
+from dmcd.runtime.multicast import open_multicast_bus
+a, b = open_multicast_bus({group!r}), open_multicast_bus({group!r})
+for i in range(3):
+    a.send(can.Message(arbitration_id=0x181 + i, data=bytes([i]), is_extended_id=False))
+b.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
+time.sleep(0.05)
+print([hex(m.arbitration_id) for m in iter(lambda: a.recv(0.0), None)])
+print([hex(m.arbitration_id) for m in iter(lambda: b.recv(0.0), None)])
+print(a.kernel_filter, isinstance(b.recv(0.0), type(None)))
+a.shutdown(); b.shutdown()
+"""
+
+
+def test_a_bus_receives_the_others_frames_not_its_own(netns: NetNs) -> None:  # noqa: F811
+    done = subprocess.run(
+        netns.command([sys.executable, "-c", BUS_CHECK.format(group=GROUP)]),
+        capture_output=True, text=True, timeout=60, env=env(),
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    assert lines[0] == "['0x80']"  # a: b's SYNC only
+    assert lines[1] == "['0x181', '0x182', '0x183']"  # b: a's frames, in order
+    assert lines[2] == "True True"  # the kernel filter is attached; nothing left over
+
+
+def test_the_channel_of_udp_multicast_is_an_ipv4_multicast_group() -> None:
+    from dmcd.config import apply_overrides
+    from dmcd.errors import ConfigError
+    from dmcd.schema import Config
+
+    with pytest.raises(ConfigError, match=r"drives\.channel must be an IPv4 multicast group"):
+        apply_overrides(Config(), ["drives.bus=udp_multicast"])  # the default: can0
+    with pytest.raises(ConfigError, match=r"drives\.channel .*got '10\.0\.0\.1'"):
+        apply_overrides(Config(), ["drives.bus=udp_multicast", "drives.channel=10.0.0.1"])
+    with pytest.raises(ConfigError, match=r"drives\.bus: expected one of"):
+        apply_overrides(Config(), ["drives.bus=remote"])  # the websocket relay is gone
+    config = apply_overrides(Config(), CROSS)
+    assert (config.drives.bus, config.drives.channel) == ("udp_multicast", GROUP)

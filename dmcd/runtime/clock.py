@@ -283,7 +283,10 @@ class RealTimeClock:
 
         If the next deadline has already passed (the previous cycle overran), it and
         every other passed deadline are skipped: ``k`` jumps to the first deadline still
-        in the future and ``skipped`` says how many were passed over.
+        in the future and ``skipped`` says how many were passed over. A wake-up a period
+        or more late (the process was stopped or descheduled in its sleep) likewise runs
+        the cycle of the last deadline passed, the others skipped: ``t = k·T`` is never
+        more than a period behind the time the cycle runs at.
         """
         t0 = self._t0_ns
         if t0 is None:
@@ -300,6 +303,11 @@ class RealTimeClock:
             deadline = t0 + k * period
         self._sleep(deadline)
         start = self._now()
+        if start - deadline >= period:  # stopped or descheduled in the sleep: those passed too
+            late = (start - deadline) // period
+            k += late
+            skipped += late
+            deadline += late * period
         self._k = k
         return CycleTiming(k, deadline, start, start - deadline, skipped)
 
