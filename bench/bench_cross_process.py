@@ -105,14 +105,18 @@ def worker(args: argparse.Namespace) -> int:
 
 def percentiles_us(ns: np.ndarray[Any, np.dtype[np.int64]]) -> dict[str, float]:
     p50, p99, p999 = np.percentile(ns.astype(np.float64) / 1e3, [50.0, 99.0, 99.9])
-    return {"p50_us": round(float(p50), 1), "p99_us": round(float(p99), 1),
-            "p999_us": round(float(p999), 1), "max_us": round(float(ns.max()) / 1e3, 1)}  # fmt: skip
+    return {
+        "p50_us": round(float(p50), 1),
+        "p99_us": round(float(p99), 1),
+        "p999_us": round(float(p999), 1),
+        "max_us": round(float(ns.max()) / 1e3, 1),
+    }
 
 
 def floor(seconds: float) -> dict[str, Any]:
     """bench_floor.py's empty Python loop (FIFO 80, mlockall) for ``seconds``."""
     sys.path.insert(0, str(ROOT / "bench"))
-    import bench_floor  # type: ignore[import-not-found]
+    import bench_floor
 
     deadlines = max(1, round(seconds * 1000))
     with tempfile.TemporaryDirectory(prefix="bench_cross_process.") as tmp:
@@ -182,7 +186,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         "seconds": args.seconds, "cycles": int(cycle["cycles"]), "skipped": cycle["skipped"],
         "overruns": cycle["overruns"], "on_time": 1.0 - cycle["missed_ratio"],
         "fault": status.get("fault"), "bus_anomalies": status.get("bus_anomalies", {}),
-        "jitter_p50_us": cycle["jitter_p50_ns"] / 1e3, "jitter_p99_us": cycle["jitter_p99_ns"] / 1e3,
+        "jitter_p50_us": cycle["jitter_p50_ns"] / 1e3,
+        "jitter_p99_us": cycle["jitter_p99_ns"] / 1e3,
         "compute_cpu": percentiles_us(cpu_ns[held]), "cycle_wall": percentiles_us(wall_ns[held]),
     }  # fmt: skip
     if not args.no_floor:
@@ -214,8 +219,10 @@ def table(r: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument("--seconds", type=float, default=60.0, help="held (default 60)")
-    parser.add_argument("--sim-priority", type=int, default=70,
-                        help="SCHED_FIFO of the drives' process (default 70; the master: 80)")  # fmt: skip
+    parser.add_argument(
+        "--sim-priority", type=int, default=70,
+        help="SCHED_FIFO of the drives' process (default 70; the master's: 80)",
+    )  # fmt: skip
     parser.add_argument("--no-floor", action="store_true", help="no bench_floor run")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)

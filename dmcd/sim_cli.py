@@ -38,14 +38,14 @@ def add_sim_parser(commands: Any) -> None:
     p.add_argument("--bus", choices=("udp_multicast",), default="udp_multicast",
                    help="the bus (udp_multicast, inside a private network namespace)")  # fmt: skip
     p.add_argument("--channel", required=True, metavar="GROUP",
-                   help="the IPv4 multicast group the master uses too, e.g. 239.74.163.2")  # fmt: skip
+                   help="the IPv4 multicast group of the master, e.g. 239.74.163.2")  # fmt: skip
     p.add_argument("--config", type=Path, metavar="FILE", help="YAML configuration file")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--from", dest="x0", type=float, default=0.0, metavar="X0",
                    help="the cart's start position in m (default 0)")  # fmt: skip
     p.add_argument("--fifo-priority", type=int, default=0, metavar="N",
                    help="SCHED_FIFO priority of the drives (1..99; default 0: normal "
-                        "scheduling); keep it below the master's (daemon.fifo_priority)")  # fmt: skip
+                   "scheduling); below the master's (daemon.fifo_priority)")  # fmt: skip
     p.set_defaults(handler=run_sim_drives, command_parser=p)
 
 

@@ -183,10 +183,12 @@ def test_a_move_settles_and_stalls_of_the_master_keep_the_cart_rolling(
         assert dt >= 0.5 * STALL_S, (before, after)
         assert after["x_m"] - before["x_m"] <= -0.5 * abs(before["v_m_s"]) * dt, (before, after)
         assert before["v_m_s"] < -1e-3  # mid-move, towards 0
-    rolled = [f"{(b['x_m'] - a['x_m']) * 1e3:.2f} mm in {(a['sim_time_s'] - b['sim_time_s']) * 1e3:.0f} ms"
-              for b, a in stalls]  # fmt: skip
-    print(f"stalls: {STALLS} x {STALL_S * 1e3:.0f} ms, the cart rolled {rolled}; skipped "
-          f"{status['cycle']['skipped'] - skipped0}; settled {true['x_m']:+.2e} m off")
+    rolled = [f"{(b['x_m'] - a['x_m']) * 1e3:.2f} mm in "
+              f"{(a['sim_time_s'] - b['sim_time_s']) * 1e3:.0f} ms" for b, a in stalls]  # fmt: skip
+    print(
+        f"stalls: {STALLS} x {STALL_S * 1e3:.0f} ms, the cart rolled {rolled}; skipped "
+        f"{status['cycle']['skipped'] - skipped0}; settled {true['x_m']:+.2e} m off"
+    )
     assert status["fault"] is None and status["settled"], status
     assert abs(true["x_m"]) <= TOLERANCE_M, true
     assert code == 0, err.read_text()[-3000:]
@@ -208,6 +210,7 @@ def test_dmcd_run_killed_mid_move_the_drives_take_the_torque_off(
             assert status["state"] == "moving" and 0.0 < status["reference"] < 0.05, status
         finally:
             rpc.close()
+        at_kill = sim.state()
         daemon.send_signal(signal.SIGKILL)
         killed = time.time()
         daemon.wait(timeout=10)
@@ -228,13 +231,20 @@ def test_dmcd_run_killed_mid_move_the_drives_take_the_torque_off(
     zero = sim.until("torque_zero", 10.0)[-1]
     assert all(state != "OPERATION_ENABLED" for state in zero["states"]), zero
     end = sim.state()
+    deadline = time.monotonic() + 5.0
+    while abs(end["v_m_s"]) > 1e-5 and time.monotonic() < deadline:  # let it come to rest
+        time.sleep(0.05)
+        end = sim.state()
     delays = ", ".join(f"node {e['node']}: {e['after_last_master_frame_s'] * 1e3:.1f} ms after "
                        f"the last frame, {e['after_last_master_heartbeat_s'] * 1e3:.1f} ms after "
                        "the last heartbeat" for e in emcys)  # fmt: skip
-    print(f"dmcd run SIGKILLed mid-move: EMCY 0x8130 {delays} (consumer timeout "
-          f"{TIMEOUT_MS} ms, heartbeat every {HEARTBEAT_MS} ms); torque zero "
-          f"{(zero['wall'] - killed) * 1e3:.0f} ms after the kill; cart at rest "
-          f"{end['x_m'] * 1e3:.2f} mm, {end['v_m_s'] * 1e3:.3f} mm/s ({err.name})")
+    print(
+        f"dmcd run SIGKILLed mid-move: EMCY 0x8130 {delays} (consumer timeout "
+        f"{TIMEOUT_MS} ms, heartbeat every {HEARTBEAT_MS} ms); torque zero "
+        f"{(zero['wall'] - killed) * 1e3:.0f} ms after the kill; the cart, at "
+        f"{at_kill['v_m_s'] * 1e3:.1f} mm/s at the kill, came to rest "
+        f"{(end['x_m'] - at_kill['x_m']) * 1e3:.2f} mm further ({err.name})"
+    )
 
 
 def test_udp_multicast_is_refused_where_another_interface_is_up(
