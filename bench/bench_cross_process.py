@@ -13,9 +13,15 @@ wait for both TPDOs, the core, both RPDOs out, the telemetry row):
   process: what ``status`` reports as ``compute`` (``bench_realtime.py``).
 
 It prints p50/p99/p99.9/max of both, the start jitter, the deadlines skipped and the share
-of cycles on time from ``status``, and beside them the on-time share of
-``bench_floor.py``'s empty Python loop run for as long just before (``--no-floor`` skips
-it): what this machine allows any 1 kHz loop.
+of cycles on time from ``status``, and beside them two floors (``--no-floor`` skips them),
+each run for as long:
+
+- **the bus alone**: the same frames with nothing of dmcd around them, a 1 kHz loop
+  (FIFO 80) that sends a SYNC, waits for two 8-byte TPDOs from an echo process (FIFO
+  ``--sim-priority``) that answers each SYNC at once, and sends two RPDOs, on the same
+  ``IsolatedMulticastBus``: what the master's compute cannot go below on this host;
+- ``bench_floor.py``'s empty Python loop: its share of cycles on time, what this machine
+  allows any 1 kHz loop.
 
     python bench/bench_cross_process.py [--seconds 60] [--sim-priority 70] [--no-floor] [--json]
 """
@@ -101,6 +107,95 @@ def worker(args: argparse.Namespace) -> int:
     np.save(args.out, np.stack([np.frombuffer(cpu, dtype=np.int64)[:n],
                                 np.frombuffer(wall, dtype=np.int64)[:n]]))  # fmt: skip
     return code
+
+
+def echo(args: argparse.Namespace) -> int:
+    """The bus floor's drives: two TPDOs back for each SYNC, nothing else."""
+    import can
+
+    from dmcd.runtime import rt
+    from dmcd.runtime.multicast import open_multicast_bus
+
+    bus = open_multicast_bus(GROUP)
+    rt.set_fifo(args.sim_priority)
+    tpdos = [can.Message(arbitration_id=0x180 + n, data=bytearray(8), is_extended_id=False)
+             for n in (1, 2)]  # fmt: skip
+    print("ready", flush=True)
+    while True:
+        msg = bus.recv(1.0)
+        if msg is not None and msg.arbitration_id == 0x080:
+            for tpdo in tpdos:
+                bus.send(tpdo)
+
+
+def bare(args: argparse.Namespace) -> int:
+    """The bus floor's master: SYNC, both TPDOs (0.4 ms at most), two RPDOs, at 1 kHz."""
+    import can
+
+    from dmcd.runtime import rt
+    from dmcd.runtime.clock import RealTimeClock
+    from dmcd.runtime.multicast import open_multicast_bus
+
+    bus = open_multicast_bus(GROUP)
+    n = round(args.seconds * 1000)
+    cpu = array("q", bytes(8 * n))
+    sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+    rpdos = [can.Message(arbitration_id=0x200 + i, data=bytearray(6), is_extended_id=False)
+             for i in (1, 2)]  # fmt: skip
+    clock = RealTimeClock(0.001)
+    rt.apply(80, lock=True, freeze=True)
+    thread_ns, mono_ns, recv, send = time.thread_time_ns, time.monotonic_ns, bus.recv, bus.send
+    missed = skipped = 0
+    clock.start()
+    for i in range(n):
+        skipped += clock.wait_next().skipped
+        c0 = thread_ns()
+        while recv(0.0) is not None:  # what came late
+            pass
+        send(sync)
+        deadline = mono_ns() + 400_000
+        got = 0
+        while got < 2:
+            left = deadline - mono_ns()
+            if left <= 0 or recv(left / 1e9) is None:
+                missed += 1
+                break
+            got += 1
+        for rpdo in rpdos:
+            send(rpdo)
+        cpu[i] = thread_ns() - c0
+    np.save(args.out, np.frombuffer(cpu, dtype=np.int64))
+    print(json.dumps({"missed": missed, "skipped": skipped}))
+    return 0
+
+
+def bus_floor(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
+    """The bus alone (``bare`` against ``echo``) in a namespace of its own."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    me = [sys.executable, str(Path(__file__).resolve())]
+    prio = ["--sim-priority", str(args.sim_priority)]
+    with private_netns() as ns:
+        drives = subprocess.Popen(ns.command([*me, "--echo", *prio]), stdout=subprocess.PIPE,
+                                  text=True, env=env)  # fmt: skip
+        try:
+            assert drives.stdout is not None
+            if drives.stdout.readline().strip() != "ready":
+                raise RuntimeError("the echo drives did not start")
+            out = tmp / "bare.npy"
+            done = subprocess.run(
+                ns.command([*me, "--bare", *prio, "--seconds", repr(args.seconds),
+                            "--out", str(out)]),
+                capture_output=True, text=True, env=env, timeout=args.seconds + 60,
+            )  # fmt: skip
+            if done.returncode != 0:
+                raise RuntimeError(f"the bare master failed: {done.stderr[-2000:]}")
+        finally:
+            drives.kill()
+            drives.wait(timeout=10)
+            if drives.stdout is not None:
+                drives.stdout.close()
+    counters: dict[str, Any] = json.loads(done.stdout.splitlines()[-1])
+    return {**counters, "compute_cpu": percentiles_us(np.load(out))}
 
 
 def percentiles_us(ns: np.ndarray[Any, np.dtype[np.int64]]) -> dict[str, float]:
@@ -191,6 +286,9 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         "compute_cpu": percentiles_us(cpu_ns[held]), "cycle_wall": percentiles_us(wall_ns[held]),
     }  # fmt: skip
     if not args.no_floor:
+        progress(f"the bus alone for {args.seconds:g} s ...")
+        with tempfile.TemporaryDirectory(prefix="bench_cross_process.") as tmp_name:
+            result["bus_floor"] = bus_floor(args, Path(tmp_name))
         progress(f"bench_floor's empty Python loop for {args.seconds:g} s ...")
         result["floor_on_time"] = floor(args.seconds)["on_time"]
     return result
@@ -205,6 +303,14 @@ def table(r: dict[str, Any]) -> str:
         f"| {c['p999_us']:.0f} µs | {c['max_us']:.0f} µs |",
         f"| cycle wall time (with the drives' round trip) | {w['p50_us']:.0f} µs "
         f"| {w['p99_us']:.0f} µs | {w['p999_us']:.0f} µs | {w['max_us']:.0f} µs |",
+    ]
+    if "bus_floor" in r:
+        b = r["bus_floor"]["compute_cpu"]
+        rows.append(
+            f"| the bus alone: SYNC, 2 TPDOs, 2 RPDOs (CPU time) | {b['p50_us']:.0f} µs "
+            f"| {b['p99_us']:.0f} µs | {b['p999_us']:.0f} µs | {b['max_us']:.0f} µs |"
+        )
+    rows += [
         "",
         f"{r['cycles']} cycles, jitter p50 {r['jitter_p50_us']:.0f} µs / p99 "
         f"{r['jitter_p99_us']:.0f} µs, {r['skipped']} deadlines skipped, "
@@ -226,11 +332,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-floor", action="store_true", help="no bench_floor run")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--echo", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--bare", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--socket", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
         return worker(args)
+    if args.echo:
+        return echo(args)
+    if args.bare:
+        return bare(args)
     if not args.seconds > 0:
         parser.error("--seconds must be > 0")
     if os.geteuid() != 0:
