@@ -3,11 +3,13 @@
 On python-can's ``udp_multicast`` (``--bus udp_multicast --channel GROUP``, an IPv4
 multicast group; opened only inside a private network namespace, see
 ``dmcd.runtime.multicast``) the drives outlive the master, as real drives do. Their time
-is the wall clock (``SimulatedCart(time_source=WALL_CLOCK)``): each SYNC advances the
-plant and the drives by the whole periods elapsed since the last advance, and while the
-master is silent (no SYNC for two periods: stalled, or dead) ``idle_tick`` does the same
-every period. So the cart rolls on under the last torques through a stall of the master,
-and a dead master's heartbeat is missed and 0x6007 takes the torque off.
+is the wall clock (``SimulatedCart(time_source=...)``): each SYNC advances the plant and
+the drives by the whole periods elapsed since the last advance, reckoned from the kernel's
+receive stamp of the SYNC (when the master sent it, however late this process reads it),
+and while the master is silent (no SYNC for two periods: stalled, or dead) ``idle_tick``
+does the same every period, by time.time(). So the cart rolls on under the last torques
+through a stall of the master, and a dead master's heartbeat is missed and 0x6007 takes
+the torque off.
 
 One JSON line per event on stdout (``event``, ``wall`` = time.time()): ``ready``;
 ``emcy`` for each EMCY a drive sends (``node``, ``code``, and the delay since the last
@@ -60,7 +62,6 @@ def run_sim_drives(args: argparse.Namespace) -> int:
     from dmcd.runtime import rt
     from dmcd.runtime.multicast import check_group, open_multicast_bus
     from dmcd.sim import SimDriveConfig, SimulatedCart
-    from dmcd.sim.cart import WALL_CLOCK
     from dmcd.simulate_cli import load_config
 
     reason = check_group(args.channel)
@@ -77,11 +78,15 @@ def run_sim_drives(args: argparse.Namespace) -> int:
         for warning in (rt.set_fifo(args.fifo_priority), rt.set_timer_slack()):
             if warning:
                 print(f"dmcd sim-drives: {warning}", file=sys.stderr)
+    # the drives' time: the kernel's receive stamp of the frame in hand (a SYNC's is when
+    # the master sent it, to a few µs, however late this process reads it), time.time()
+    # between frames: both CLOCK_REALTIME (a step of the system clock would jump the plant)
+    now_s = [time.time()]
     sim = SimulatedCart(
         bus, config.plant, args.x0, period, tuple(d.node_ids),  # type: ignore[arg-type]
         SimDriveConfig(rated_torque_nm=d.rated_torque_nm,
                        torque_constant_nm_per_a=d.torque_constant_nm_per_a),
-        time_source=WALL_CLOCK,  # each SYNC and idle tick advances by the time elapsed
+        time_source=lambda: now_s[0],  # each SYNC and idle tick: the periods elapsed
     )  # fmt: skip
     last_frame_wall = last_heartbeat_wall = time.time()  # kernel receive times (wall clock)
     sent_emcy: list[tuple[float, int, bytes]] = []
@@ -117,6 +122,7 @@ def run_sim_drives(args: argparse.Namespace) -> int:
             now = time.monotonic()
             if msg is not None:
                 syncs = sim.clock.syncs
+                now_s[0] = msg.timestamp
                 sim.handle(msg)
                 last_frame_wall = msg.timestamp  # every frame here is the master's: ours are
                 if msg.arbitration_id == master_heartbeat_cob:  # filtered out by the bus
@@ -124,6 +130,7 @@ def run_sim_drives(args: argparse.Namespace) -> int:
                 if sim.clock.syncs != syncs or msg.arbitration_id == master_heartbeat_cob:
                     next_idle = now + 2 * period
             if now >= next_idle:  # the master is silent: time goes on by the wall clock
+                now_s[0] = time.time()
                 sim.idle_tick()  # the periods elapsed up to now
                 next_idle = now + period
             while sent_emcy:
