@@ -2,7 +2,7 @@
 # Bring the interface up first (the system does, not dmcd):
 #   ip link set can0 up type can bitrate 1000000
 # Every key not given here takes the built-in default (config/sim.yaml spells them out).
-# The mechanics below are the reference cart of SPEC §6: measure yours and set them.
+# The motor data and mechanics below are the reference cart of SPEC §6: set yours.
 
 drives:
   bus: socketcan
@@ -10,15 +10,31 @@ drives:
   node_ids: [1, 2]
   master_node_id: 127
   mode: cst                    # CiA 402 cyclic synchronous torque; maxon current mode: current
-  rated_torque_nm: 0.25        # 0x6076 of the motors (N·m)
-  torque_max_nm: 0.5           # per motor (N·m), written to 0x6072
-  torque_constant_nm_per_a: 0.025   # current mode only (N·m/A)
+  polarity: [normal, normal]   # 0x607E per motor; reversed for a mirror-mounted motor
+  #
+  # YOUR MOTORS' DATA -- fill these in from the motor's and the drive's data sheets. The
+  # values below are the simulated reference cart's (SPEC), placeholders, not facts about
+  # your hardware. dmcd checks torque_max_nm <= current_limit_a x torque_constant_nm_per_a.
+  rated_torque_nm: 0.25        # motor data sheet: nominal (max. continuous) torque -> 0x6076
+  torque_constant_nm_per_a: 0.025   # motor data sheet: torque constant (current mode: mA -> N.m)
+  current_limit_a: 20.0        # drive output current limit, <= the motor's and drive's peak
+  torque_max_nm: 0.5           # the most torque dmcd may ask per motor (N.m) -> 0x6072
+  #
+  # the mechanics: measure yours
   gear_ratio: 5.0              # motor turns per pinion turn
   pinion_radius_m: 0.01
-  encoder_counts_per_turn: 8192     # quadrature counts (4 × 2048 pulses)
-  master_heartbeat_ms: 100
+  encoder_counts_per_turn: 8192     # quadrature counts (4 x 2048 pulses)
+  #
+  # protection when the master dies or its cycle hangs: the drives keep the last torque
+  # until their heartbeat consumer (heartbeat_timeout_ms after the last master heartbeat)
+  # quick-stops them. At 2 x 0.5 N.m the reference cart accelerates at 38.5 m/s^2: 10 ms
+  # is 1.9 mm from rest (2.3 mm from 0.04 m/s); 500 ms would be 4.8 m. A master stall
+  # over 8 ms (timeout - heartbeat period) stops the drives. The heartbeat every 2 ms
+  # costs 27.5 us of bus time per 1 ms cycle (456 of 1000 us in all).
+  # Figures: python -m dmcd.drives.safety config/cart.yaml
+  master_heartbeat_ms: 2
+  heartbeat_timeout_ms: 10
   drive_heartbeat_ms: 100
-  heartbeat_timeout_ms: 500    # the drives quick-stop when the master is silent this long
   abort_connection: quick_stop
   rx_timeout_s: 0.0004         # how long a cycle waits for both TPDOs
 

@@ -98,9 +98,11 @@ drives:
   master_node_id: 127
   mode: cst
   torque_constant_nm_per_a: 0.025
+  # lenient for a non-real-time host (a laptop, a VM): the simulated drives notice a
+  # master stall only beyond 0.9 s (config/cart.yaml: the real cart's strict figures)
   master_heartbeat_ms: 100
   drive_heartbeat_ms: 100
-  heartbeat_timeout_ms: 500
+  heartbeat_timeout_ms: 1000
   abort_connection: quick_stop
   sdo_timeout_s: 0.5
   enable_timeout_cycles: 100
@@ -109,6 +111,10 @@ drives:
   encoder_counts_per_turn: 8192
   torque_max_nm: 0.5
   rated_torque_nm: 0.25
+  current_limit_a: 20.0
+  polarity:                   # 0x607E per motor: normal | reversed (mirror-mounted)
+  - normal
+  - normal
   torque_delay_cycles: 1
   linear_scale_resolution_m: 0.0
 

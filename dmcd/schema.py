@@ -53,6 +53,16 @@ class DrivesConfig:
     ``channel``, for ``dmcd run``). ``mode``: CiA 402 cyclic synchronous torque
     (``cst``, 0x6071 in ‰ of the rated torque) or maxon's current mode (``current``,
     0x2030 in mA through ``torque_constant_nm_per_a``).
+
+    The motor's data (``rated_torque_nm``, ``torque_constant_nm_per_a``) and the limits
+    (``torque_max_nm`` per motor, ``current_limit_a`` the drive's output current) must
+    agree: ``torque_max_nm`` ≤ ``current_limit_a`` × ``torque_constant_nm_per_a``.
+    ``polarity`` per motor (``normal`` | ``reversed``, in ``node_ids`` order): 0x607E,
+    ``reversed`` for a mirror-mounted motor, so that positive torque and counts mean
+    the same cart direction on both. The master's heartbeat (every
+    ``master_heartbeat_ms``) is watched by the drives for ``heartbeat_timeout_ms``
+    (their reaction: ``abort_connection``); ``dmcd.drives.safety`` gives the distance
+    the cart can run at full torque meanwhile.
     """
 
     bus: Literal["virtual", "direct", "socketcan", "remote"] = "virtual"
@@ -68,7 +78,9 @@ class DrivesConfig:
     torque_constant_nm_per_a: float = 0.025
     master_heartbeat_ms: int = 100
     drive_heartbeat_ms: int = 100
-    heartbeat_timeout_ms: int = 500
+    # lenient for the embedded simulation on a non-real-time host: a master stall up to
+    # 0.9 s goes unnoticed (config/cart.yaml sets the real cart's, see dmcd.drives.safety)
+    heartbeat_timeout_ms: int = 1000
     abort_connection: Literal["quick_stop", "disable_voltage", "fault"] = "quick_stop"
     sdo_timeout_s: float = 0.5
     enable_timeout_cycles: int = 100
@@ -77,6 +89,11 @@ class DrivesConfig:
     encoder_counts_per_turn: int = 8192
     torque_max_nm: float = 0.5
     rated_torque_nm: float = 0.25
+    current_limit_a: float = 20.0  # the drive's output current limit (0x6410:2 in mA)
+    polarity: tuple[Literal["normal", "reversed"], Literal["normal", "reversed"]] = (
+        "normal",
+        "normal",
+    )
     torque_delay_cycles: int = 1
     linear_scale_resolution_m: float = 0.0
 
@@ -86,6 +103,29 @@ class DrivesConfig:
         _positive("torque_max_nm", self.torque_max_nm, "N·m")
         _positive("rated_torque_nm", self.rated_torque_nm, "N·m")
         _positive("torque_constant_nm_per_a", self.torque_constant_nm_per_a, "N·m/A")
+        _positive("current_limit_a", self.current_limit_a, "A")
+        if not 1 <= round(self.current_limit_a * 1000.0) <= 0xFFFF:
+            raise ConfigError(
+                f"current_limit_a must be in [0.001, 65.535] A (0x6410:2 is UNSIGNED16 mA), "
+                f"got {self.current_limit_a!r}"
+            )
+        reachable_nm = self.current_limit_a * self.torque_constant_nm_per_a
+        if self.torque_max_nm > reachable_nm * (1.0 + 1e-9):
+            raise ConfigError(
+                f"torque_max_nm ({self.torque_max_nm} N·m) must not exceed current_limit_a × "
+                f"torque_constant_nm_per_a = {self.current_limit_a} A × "
+                f"{self.torque_constant_nm_per_a} N·m/A = {reachable_nm:g} N·m: the drive "
+                "cannot give that torque"
+            )
+        pol = self.polarity
+        if not (isinstance(pol, tuple) and len(pol) == 2):
+            raise ConfigError(f"polarity must be two entries (one per motor), got {pol!r}")
+        for i, value in enumerate(pol):
+            if value not in ("normal", "reversed"):
+                raise ConfigError(
+                    f"polarity[{i}] must be normal or reversed (0x607E of node "
+                    f"{self.node_ids[i]!r}), got {value!r}"
+                )
         _positive("sdo_timeout_s", self.sdo_timeout_s, "s")
         _positive("rx_timeout_s", self.rx_timeout_s, "s")
         if not (isinstance(self.channel, str) and self.channel):
@@ -267,6 +307,19 @@ class Config:
         if not (isinstance(p, float | int) and math.isfinite(p) and 1e-5 <= p <= 0.1):
             raise ConfigError(f"period_s must be in [1e-5, 0.1] s, got {p!r}")
         drives = self.drives
+        if drives.bus != "direct":  # the drives are told the period: 0x1006 µs, 0x60C2
+            from dmcd.drives.epos3 import interpolation_period
+
+            period_us = round(p * 1e6)
+            try:
+                if abs(period_us - p * 1e6) > 1e-6:
+                    raise ValueError("not a whole number of µs")
+                interpolation_period(period_us)
+            except ValueError as exc:
+                raise ConfigError(
+                    f"period_s = {p!r} s cannot be given to the drives (0x1006 in whole µs, "
+                    f"0x60C2 as 1..255 × 10^-3..10^-6 s): {exc}"
+                ) from exc
         try:  # the observer's bounds depend on the period
             Observer(self.observer, p)
         except ConfigError as exc:

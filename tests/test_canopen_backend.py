@@ -331,7 +331,9 @@ def test_a_lost_master_heartbeat_ends_in_a_latched_fault() -> None:
         runner = runner_on(backend)
         run_cycles(backend, runner, 10)
         backend.bus.heartbeat_every = 10**9  # the master falls silent (its cycle goes on)
-        run_cycles(backend, runner, 800, 10)
+        # the drives' consumer time (1 ms cycles), plus the last heartbeat's period
+        silent = Config().drives.heartbeat_timeout_ms + Config().drives.master_heartbeat_ms
+        run_cycles(backend, runner, silent + 300, 10)
         assert backend.bus.fault is not None and "0x8130" in backend.bus.fault
         assert all(d.state != cia402.State.OPERATION_ENABLED for d in backend.sim.drives)
         assert [d.torque_nm for d in backend.sim.drives] == [0.0, 0.0]

@@ -25,11 +25,12 @@ from typing import Any
 
 import pytest
 
+from dmcd.schema import Config
 from tests.test_daemon import Rpc
 
 pytest.importorskip("can_remote")
 
-TIMEOUT_S = 0.5  # drives.heartbeat_timeout_ms
+TIMEOUT_S = Config().drives.heartbeat_timeout_ms / 1000.0  # the drives' consumer time
 MASTER = """
 import sys, time
 from dmcd.config import apply_overrides

@@ -150,8 +150,9 @@ def faulted(h: Harness, kind: str) -> dict[str, Any]:
     assert status["state"] == "faulted", status
     detail: dict[str, Any] = status["fault_detail"]
     assert detail["kind"] == kind, detail
-    if kind == "bus":  # nothing gets through: the drives' heartbeat consumers (0.5 s)
-        k = h.until(lambda: h.torques_nm() == [0.0, 0.0], 600)
+    if kind == "bus":  # nothing gets through: the drives' heartbeat consumers react
+        limit = Config().drives.heartbeat_timeout_ms + 100  # ms = cycles at 1 kHz
+        k = h.until(lambda: h.torques_nm() == [0.0, 0.0], limit)
         print(f"bus-off: the drives took the torque off themselves after {k} cycles")
     elif detail["reaction"] == "off":
         h.cycles(2)  # the next RPDOs carry zero, applied at the next SYNC

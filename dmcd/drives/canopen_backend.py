@@ -2,10 +2,21 @@
 
 One cycle (``sync`` then ``command``) puts exactly one SYNC, one RPDO per drive and the
 master's heartbeat at its period on the bus, and takes one TPDO per drive (plus the
-drives' heartbeats and any EMCY). Frames are packed and unpacked with precompiled
-``struct`` codecs into preallocated messages; no canopen object is touched in the cycle.
-CiA 402 enabling happens here too: each cycle's controlword is the next step from the
-decoded statusword towards the wanted state (``dmcd.drives.cia402``).
+drives' heartbeats and any EMCY). The master heartbeat is sent from the cycle, never
+from a thread or timer of its own, so that a hung cycle stops it as a dead process does
+(``dmcd.drives.startup`` says why, and how start-up keeps it going).
+
+In CST, statusword bit 12 is "drive follows the command value" (CiA 402: set in
+Operation enabled while the drive uses the master's target; clear when a local reason,
+a halt input or a safety function, keeps it from doing so). A drive in Operation
+enabled with bit 12 clear for more than ``follow_grace_cycles`` TPDOs in a row is a
+latched drive fault naming it: its torque is not the one commanded, and repeating
+torques as for missing feedback would only wind the controller up.
+
+Frames are packed and unpacked with precompiled ``struct`` codecs into preallocated
+messages; no canopen object is touched in the cycle. CiA 402 enabling happens here too:
+each cycle's controlword is the next step from the decoded statusword towards the wanted
+state (``dmcd.drives.cia402``).
 
 In lockstep, ``pump`` (the simulated drives' frame processing) runs right after the SYNC
 in the same thread, so a run is bit-for-bit repeatable; on a real bus ``rx_timeout_s``
@@ -15,6 +26,7 @@ bounds the wait for the TPDOs.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable
@@ -35,6 +47,7 @@ from dmcd.drives.epos3 import (
     TPDO1,
 )
 from dmcd.drives.interface import Feedback
+from dmcd.drives.startup import StartupKeeper
 from dmcd.drives.units import Units
 
 log = structlog.get_logger("dmcd.drives")
@@ -48,6 +61,7 @@ HOLD_WORD = {
 }
 """The controlword that keeps a drive in a state it has reached."""
 ENABLED = cia402.State.OPERATION_ENABLED
+SW_FOLLOWS = 0x1000  # statusword bit 12 in CST: the drive follows the command value
 
 # SocketCAN error frames (linux/can/error.h): class bits in the CAN id, details in data
 CAN_ERR_CRTL = 0x00000004  # controller problems, data[1] says which
@@ -73,6 +87,7 @@ class DriveStatus:
     was_enabled: bool = False  # reached Operation enabled since the last enable request
     heartbeat_cycle: int = 0  # the master's cycle of its last heartbeat (or of the enable)
     rebooted: bool = False  # a boot-up frame came: its set-up (PDO mapping...) is gone
+    not_following: int = 0  # TPDOs in a row in Operation enabled with bit 12 clear (CST)
 
 
 class CanopenDrives:
@@ -92,6 +107,7 @@ class CanopenDrives:
         rx_timeout_s: float = 0.0,
         drive_heartbeat_timeout_s: float = 0.0,
         between: Callable[[], object] | None = None,
+        follow_grace_cycles: int = 3,
     ) -> None:
         self.bus = bus
         self.units = units
@@ -132,6 +148,10 @@ class CanopenDrives:
         self._reported: Counter[str] = Counter()
         self.frames_in = 0
         self.frames_out = 0
+        # CST: bit 12 clear in Operation enabled this many TPDOs in a row is a fault (the
+        # first TPDOs after enabling may still have it clear)
+        self.follow_grace_cycles = follow_grace_cycles if mode == "cst" else 0
+        self.keeper: StartupKeeper | None = None  # start-up hold cycles (real bus only)
 
     # -- commands from the shell (between cycles) -------------------------------------------
 
@@ -172,7 +192,21 @@ class CanopenDrives:
 
     @property
     def enabled(self) -> bool:
-        return all(d.state == cia402.State.OPERATION_ENABLED for d in self.drives)
+        """Both in Operation enabled and, in CST, following the command value (bit 12)."""
+        follows = SW_FOLLOWS if self.follow_grace_cycles else 0
+        return all(d.state == ENABLED and d.statusword & follows == follows for d in self.drives)
+
+    def take_over(self) -> None:
+        """The cycle starts: the start-up hold cycles stop (``dmcd.drives.startup``); a
+        keeper that ended early (the bus failed under it) is a latched bus fault."""
+        keeper = self.keeper
+        if keeper is None:
+            return
+        keeper.stop()
+        self.keeper = None
+        if keeper.error is not None:
+            self.needs_setup = True
+            self._latch(f"start-up hold cycles failed: {keeper.error!r}", "bus")
 
     # -- the cycle --------------------------------------------------------------------------
 
@@ -196,6 +230,8 @@ class CanopenDrives:
 
     def sync(self, t_s: float) -> Feedback:
         """Send SYNC (and the master heartbeat when due); collect both TPDOs."""
+        if self.keeper is not None and self.keeper.thread is not threading.current_thread():
+            self.take_over()
         self.t_s = t_s + self.log_offset_s
         a, b = self.drives
         a.tpdo_seen = b.tpdo_seen = False
@@ -263,6 +299,16 @@ class CanopenDrives:
             d.tpdo_seen = True
             if state == cia402.State.OPERATION_ENABLED:
                 d.was_enabled = True
+                grace = self.follow_grace_cycles
+                if grace and not status & SW_FOLLOWS:
+                    d.not_following += 1
+                    if d.not_following > grace and d.target is ENABLED:
+                        self._latch(f"node {d.node_id}: Operation enabled but not following "
+                                    f"the torque target (statusword 0x{status:04X}, bit 12 "
+                                    f"clear for {d.not_following} cycles: a halt, a safety "
+                                    "function or a local set-point)")  # fmt: skip
+                else:
+                    d.not_following = 0
             elif d.was_enabled and d.target == cia402.State.OPERATION_ENABLED:
                 code = d.emcy[-1][1] if d.emcy else 0
                 self._latch(f"node {d.node_id}: left Operation enabled for {state.name} "
@@ -346,6 +392,7 @@ class CanopenDrives:
         The RPDOs are synchronous: one more SYNC makes them act (and, in lockstep, the
         simulated drives process it) before the NMT stop ends PDO traffic.
         """
+        self.take_over()
         self.disable()
         for d, msg in zip(self.drives, self.rpdo_msgs, strict=True):
             d.controlword = cia402.CW_DISABLE_VOLTAGE
@@ -375,10 +422,3 @@ class CanopenDrives:
             log.warning("bus anomalies", cycle=self.cycle, new=grown, total=dict(self.anomalies))
             self._reported = Counter(self.anomalies)
         return grown
-
-    def drive_torque_nm(self, i: int) -> float:
-        """The torque drive ``i`` reports (its TPDO's torque or current actual)."""
-        d = self.drives[i]
-        if self.current_mode:
-            return self.units.ma_to_torque(d.actual)
-        return self.units.permille_to_torque(d.actual)

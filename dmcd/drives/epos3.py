@@ -5,11 +5,12 @@ node and the step: NMT pre-operational → identity → power stage off (control
 0x0000 "disable voltage", so that a drive found enabled, e.g. after an NMT reset
 communication, drops its torque and accepts the mode) → every PDO disabled → TPDO1
 (statusword, position actual, torque or current actual) on every SYNC → RPDO1
-(controlword, target torque or current) synchronous → drive-side protection (heartbeat
-consumer 0x1016:1 watching the master, producer heartbeat 0x1017, abort-connection
-option 0x6007) → mode (CST 10 or maxon current −3) → torque limits → read-back → NMT
-operational. CiA 402 enabling then happens in the cycle, through the RPDO's controlword
-(``dmcd.drives.canopen_backend``).
+(controlword, target torque or current) synchronous → the cycle's period (0x1006
+communication cycle period in µs, 0x60C2 interpolation time period as value × 10^index
+s) → drive-side protection (heartbeat consumer 0x1016:1 watching the master, producer
+heartbeat 0x1017, abort-connection option 0x6007) → polarity 0x607E → mode (CST 10 or
+maxon current −3) → torque limits → read-back → NMT operational. CiA 402 enabling then
+happens in the cycle, through the RPDO's controlword (``dmcd.drives.canopen_backend``).
 
 The read-back reads every object the set-up wrote (its last value) over SDO, and the
 mode display 0x6061: a drive that acknowledges a write without applying it (a firmware
@@ -77,10 +78,26 @@ class Epos3Setup:
     max_torque_permille: int
     current_limit_ma: int
     sdo_timeout_s: float
+    period_us: int = 1000  # the SYNC period: 0x1006 and 0x60C2
+    polarity: int = 0  # 0x607E: 0 normal, POLARITY_REVERSED for a mirror-mounted motor
 
 
-def _u32(value: int) -> bytes:
-    return struct.pack("<I", value)
+POLARITY_REVERSED = 0xC0
+"""0x607E bits 7 (position) and 6 (velocity) (CiA 402: 1 = multiply by −1; verified on
+Synapticon's published 0x607E). CiA 402 has no torque bit: both are written, and whether
+the drive reverses its torque with them in CST is to be verified on the EPOS (maxon's
+firmware specification); the read-back proves only that the value was kept."""
+
+
+def interpolation_period(period_us: int) -> tuple[int, int]:
+    """0x60C2 (sub1 value UNSIGNED8, sub2 index INTEGER8, period = value × 10^index s)
+    for a period in µs: the largest index in −6..−3 that keeps the value an integer in
+    1..255, e.g. 1000 µs → (1, −3), 2500 µs → (25, −4). ``ValueError`` if none does."""
+    for index in (-3, -4, -5, -6):
+        scale = 10 ** (6 + index)  # µs per unit of the value
+        if period_us % scale == 0 and 1 <= period_us // scale <= 255:
+            return period_us // scale, index
+    raise ValueError(f"{period_us} µs is not value × 10^index s with value in 1..255")
 
 
 class _Sdo:
@@ -220,10 +237,17 @@ def configure(
     _map_pdo(sdo, 0x1800, 0x1A00, COB_TPDO1 + nid, TPDO1_MAP[setup.mode])
     step("RPDO1: controlword, target torque/current, synchronous")
     _map_pdo(sdo, 0x1400, 0x1600, COB_RPDO1 + nid, RPDO1_MAP[setup.mode])
+    step("cycle period: 0x1006 communication cycle period, 0x60C2 interpolation period")
+    sdo.write(0x1006, 0, "<I", setup.period_us)
+    value, index = interpolation_period(setup.period_us)
+    sdo.write(0x60C2, 1, "<B", value)
+    sdo.write(0x60C2, 2, "<b", index)
     step("drive-side protection: heartbeat consumer, producer heartbeat, abort connection")
     sdo.write(0x1016, 1, "<I", (setup.master_node_id << 16) | setup.heartbeat_timeout_ms)
     sdo.write(0x1017, 0, "<H", setup.drive_heartbeat_ms)
     sdo.write(0x6007, 0, "<h", ABORT_OPTION[setup.abort_connection])
+    step("polarity")
+    sdo.write(0x607E, 0, "<B", setup.polarity)
     step("mode of operation")
     mode = MODE_CST if setup.mode == "cst" else MODE_CURRENT
     sdo.write(0x6060, 0, "<b", mode)

@@ -9,6 +9,7 @@ caller's thread, so a run is bit-for-bit repeatable.
 from __future__ import annotations
 
 import threading
+import time
 import uuid
 from collections.abc import Callable
 from contextlib import ExitStack
@@ -18,12 +19,12 @@ from typing import Any
 import can
 import canopen
 
-from dmcd.drives import cia402
 from dmcd.drives.canopen_backend import CanopenDrives
 from dmcd.drives.direct import DirectDrives
 from dmcd.drives.eds import load_od
-from dmcd.drives.epos3 import DriveSetupError, Epos3Setup, configure
+from dmcd.drives.epos3 import POLARITY_REVERSED, DriveSetupError, Epos3Setup, configure
 from dmcd.drives.interface import DrivePair
+from dmcd.drives.startup import Pacer, StartupKeeper
 from dmcd.plant import Cart
 from dmcd.schema import Config
 from dmcd.sim import SimDriveConfig, SimulatedCart
@@ -98,7 +99,13 @@ def open_log(canlog: str | None, stack: ExitStack) -> SafeLog | None:
     return SafeLog(writer)
 
 
+STARTUP_HOLD_S = 10.0
+"""On a real bus: how long the start-up hold cycles go on without the cycle taking over
+(a start-up that hangs longer stops the heartbeat: the drives react as to a dead master)."""
+
+
 def setups(config: Config) -> list[Epos3Setup]:
+    """What each drive is set up with, in ``node_ids`` order (``drives.polarity`` too)."""
     d = config.drives
     units = d.units()
     return [
@@ -111,10 +118,12 @@ def setups(config: Config) -> list[Epos3Setup]:
             abort_connection=d.abort_connection,
             rated_torque_mnm=units.rated_torque_mnm,
             max_torque_permille=units.max_torque_permille(d.torque_max_nm),
-            current_limit_ma=min(0xFFFF, units.torque_to_ma(d.torque_max_nm)),
+            current_limit_ma=round(d.current_limit_a * 1000.0),
             sdo_timeout_s=d.sdo_timeout_s,
+            period_us=round(config.period_s * 1e6),
+            polarity=POLARITY_REVERSED if polarity == "reversed" else 0,
         )
-        for node_id in d.node_ids
+        for node_id, polarity in zip(d.node_ids, d.polarity, strict=True)
     ]
 
 
@@ -144,6 +153,8 @@ def open_backend(
             sim_bus, config.plant, x0_m, period, tuple(d.node_ids),  # type: ignore[arg-type]
             SimDriveConfig(rated_torque_nm=d.rated_torque_nm,
                            torque_constant_nm_per_a=d.torque_constant_nm_per_a),
+            # the simulated cart has its motors mounted as the configuration says
+            mirrored=(d.polarity[0] == "reversed", d.polarity[1] == "reversed"),
         )  # fmt: skip
         stack.callback(sim.close)
         logger = open_log(canlog, stack)
@@ -152,8 +163,9 @@ def open_backend(
             master_bus, tuple(d.node_ids), d.units(), d.mode, period,  # type: ignore[arg-type]
             d.master_node_id, d.master_heartbeat_ms / 1000.0, pump=sim.pump, listener=logger,
             drive_heartbeat_timeout_s=heartbeat_timeout_s(config), between=sim.between_cycles,
+            follow_grace_cycles=d.max_missed_feedback,
         )  # fmt: skip
-        enable(drives, d.enable_timeout_cycles, period)
+        enable(drives, d.enable_timeout_cycles, period)  # lockstep: not paced
         return Backend(drives, sim.cart, stack, drives, sim)
     except BaseException:
         stack.close()
@@ -187,8 +199,11 @@ def _open_real_bus(
             bus, tuple(d.node_ids), d.units(), d.mode, config.period_s,  # type: ignore[arg-type]
             d.master_node_id, d.master_heartbeat_ms / 1000.0, listener=logger,
             rx_timeout_s=d.rx_timeout_s, drive_heartbeat_timeout_s=heartbeat_timeout_s(config),
+            follow_grace_cycles=d.max_missed_feedback,
         )  # fmt: skip
-        enable(drives, d.enable_timeout_cycles, config.period_s)
+        pacer = Pacer(config.period_s, time.monotonic_ns)
+        enable(drives, d.enable_timeout_cycles, config.period_s, pacer)
+        hold(drives, pacer, STARTUP_HOLD_S)
         return Backend(drives, None, stack, drives)
     except BaseException:
         stack.close()
@@ -241,20 +256,27 @@ def configure_over_sdo(
         notifier.stop()
 
 
-def enable(drives: CanopenDrives, max_cycles: int, period_s: float) -> None:
-    """Walk both drives to Operation enabled through the RPDO controlword, zero torque."""
-    drives.enable()
-    for k in range(max_cycles):
-        drives.sync(k * period_s)
-        drives.command(0.0, 0.0)
-        if drives.enabled:
-            # the run's t = 0 comes next: logged times go on from here
-            drives.log_offset_s = (k + 1) * period_s
-            return
-    states = ", ".join(f"node {s.node_id}: {cia402.State(s.state).name}" for s in drives.drives)
-    raise DriveSetupError(
-        f"CiA 402 enable: not Operation enabled after {max_cycles} cycles ({states})"
-    )
+def enable(
+    drives: CanopenDrives, max_cycles: int, period_s: float, pacer: Pacer | None = None
+) -> None:
+    """Walk both drives to Operation enabled through the RPDO controlword, zero torque.
+
+    ``pacer`` (a real bus): one cycle per absolute deadline at the period; without one
+    (lockstep) the cycles run back to back, as the simulated drives' time is the SYNC's.
+    """
+    from dmcd.drives import startup
+
+    assert abs(drives.period_s - period_s) < 1e-12
+    startup.enable(drives, max_cycles, pacer or Pacer(period_s, None))
+
+
+def hold(drives: CanopenDrives, pacer: Pacer, max_s: float) -> StartupKeeper:
+    """Start the hold cycles that carry SYNC and heartbeat on ``pacer``'s deadlines until
+    the cycle's first ``sync`` (``dmcd.drives.startup``)."""
+    keeper = StartupKeeper(drives, pacer, max_s)
+    drives.keeper = keeper
+    keeper.start()
+    return keeper
 
 
 def heartbeat_timeout_s(config: Config) -> float:

@@ -67,7 +67,8 @@ class SimulatedCart:
     simulation refuses: ``unknown_frames`` (no one listens on that COB-ID),
     ``ignored_frames`` (remote, error or 29-bit frames), ``malformed_frames`` (wrong
     length: SYNC, NMT; the drives count their own), ``handler_errors``, ``lost_frames``
-    (arrived while the bus was off).
+    (arrived while the bus was off). ``mirrored`` per motor: mounted mirror-wise, its
+    positive rotation moving the cart the negative way (see ``SimulatedEpos3``).
     """
 
     def __init__(
@@ -78,6 +79,7 @@ class SimulatedCart:
         period_s: float,
         node_ids: tuple[int, int] = (1, 2),
         config: SimDriveConfig = SimDriveConfig(),  # noqa: B008 - frozen, shared safely
+        mirrored: tuple[bool, bool] = (False, False),
     ) -> None:
         if (len(node_ids) != 2 or node_ids[0] == node_ids[1]
                 or not all(type(n) is int and 1 <= n <= 127 for n in node_ids)):  # fmt: skip
@@ -104,9 +106,9 @@ class SimulatedCart:
             SimulatedEpos3(
                 node_id, self.network, self.clock, config,
                 encoder_pulses_per_turn=pulses, rpm_per_m_s=rpm_per_m_s,
-                on_sync_cob_change=self._resubscribe_sync,
+                on_sync_cob_change=self._resubscribe_sync, mirrored=mirror,
             )
-            for node_id in node_ids
+            for node_id, mirror in zip(node_ids, mirrored, strict=True)
         )  # fmt: skip
         self.network.subscribe(0, self._on_nmt)
         self._ready = True

@@ -136,6 +136,13 @@ class Faults:
     dead. The master sees no frame on 0x700 + node for longer than its own timeout for
     that drive (e.g. 1.5 × the 0x1017 it wrote): "drive heartbeat lost".
 
+    ``not_following`` (bool): in Operation enabled the drive stops following the torque
+    target (no torque) and clears statusword bit 12 in CST, "drive follows the command
+    value" (CiA 402: clear when a local reason, a halt input or a safety function, keeps
+    the drive from following the master's target). The state stays Operation enabled.
+    The master sees bit 12 clear in the TPDO (``dmcd.drives.canopen_backend`` latches a
+    fault after a few).
+
     ``ignore_sdo_writes`` (frozenset of (index, sub)): an SDO download to one of these
     objects is answered with a normal download confirmation (0x60) but neither stored
     nor acted upon; canopen's own checks (object exists, writable, length) still abort
@@ -149,6 +156,7 @@ class Faults:
     freeze_encoder: bool = False
     encoder_offset_counts: int = 0
     mute_heartbeat: bool = False
+    not_following: bool = False
     ignore_sdo_writes: frozenset[tuple[int, int]] = frozenset()
 
 

@@ -10,7 +10,18 @@ write does) lives in ``dmcd.sim.objects``; this module is the drive's behaviour.
 
 Where the drive's behaviour is a choice, it is this:
 - torque acts only in Operation enabled; |target| beyond 0x6072 is clipped (statusword
-  bit 11 "internal limit active"); a target beyond ``overcurrent_torque_nm`` is an
+  bit 11 "internal limit active"); in CST statusword bit 12 "drive follows the command
+  value" is set in Operation enabled (CiA 402), clear with ``Faults.not_following`` (a
+  halt input or a safety function: no torque then);
+- a mirror-mounted motor (``mirrored``: its positive rotation moves the cart the
+  negative way) reports counts and speed with the opposite sign and turns a positive
+  torque into a negative force; polarity 0x607E = 0xC0 reverses position, velocity and
+  torque (targets and actual values) again, so that it behaves as an unmirrored one.
+  0x607E takes 0 or 0xC0 only (one bit alone would reverse the position but not the
+  torque: a positive feedback loop in a torque mode), outside Operation enabled;
+- 0x1006 (communication cycle period, µs) and 0x60C2 (interpolation time period) are
+  kept and read back (``cycle_period_us``, ``interpolation_period_s``); the simulation
+  does not monitor the SYNC with them; a target beyond ``overcurrent_torque_nm`` is an
   overcurrent: EMCY 0x2310 and FAULT;
 - a fault goes straight to FAULT (the reaction, torque off, is instantaneous here);
 - quick stop: zero torque in QUICK_STOP_ACTIVE, then SWITCH_ON_DISABLED once the motor is
@@ -67,6 +78,7 @@ from dmcd.sim.config import (
 from dmcd.sim.objects import ObjectGlue
 from dmcd.sim.pdo import RxPdo, TxPdo
 
+SW_FOLLOWS = 0x1000  # statusword bit 12 in CST: the drive follows the command value
 _EMCY = struct.Struct("<HB5x")
 _HB_STATE = {s: bytes((s,)) for s in (NMT_BOOT, NMT_STOPPED, NMT_OPERATIONAL, NMT_PRE_OPERATIONAL)}
 _I32_MIN, _I32_MAX = -(1 << 31), (1 << 31) - 1
@@ -97,8 +109,16 @@ class SimulatedEpos3:
         encoder_pulses_per_turn: int,
         rpm_per_m_s: float,
         on_sync_cob_change: Callable[[], None] | None = None,
+        mirrored: bool = False,
     ) -> None:
         self.node_id = node_id
+        self.mirrored = mirrored
+        self._motor_sign = -1 if mirrored else 1  # the motor's direction against the cart's
+        self._polarity_sign = 1  # 0x607E: -1 with 0xC0
+        self._sign = self._motor_sign  # reported and commanded values against the cart's
+        self.cycle_period_us = 0  # 0x1006
+        self.interpolation_period_s = 0.0  # 0x60C2 value × 10^index
+        self._not_following = False  # Faults.not_following, as last applied
         self.config = config
         self.faults = Faults()
         self.clock = clock
@@ -167,8 +187,14 @@ class SimulatedEpos3:
         faults = self.faults
         if not faults.freeze_encoder:
             self.latch_encoder(counts)
+        if faults.not_following is not self._not_following:
+            self._not_following = faults.not_following
+            self.refresh_statusword()
+            self.update_torque()
         self.speed_m_s = speed_m_s
-        self.velocity_rpm = _clamp(round(speed_m_s * self._rpm_per_m_s), _I32_MIN, _I32_MAX)
+        self.velocity_rpm = _clamp(
+            round(self._sign * speed_m_s * self._rpm_per_m_s), _I32_MIN, _I32_MAX
+        )
         for watch in self.watches:
             if watch.armed and now - watch.last_ns > watch.timeout_ns:
                 self._heartbeat_lost(watch)
@@ -184,11 +210,13 @@ class SimulatedEpos3:
                 self.hb_next_ns = now + self.hb_period_ns
 
     def latch_encoder(self, counts: int) -> None:
-        """Position actual from the motor's encoder count (the plant's): injected offset
-        added, the count at the last power-up subtracted, wrapped to int32."""
-        raw = counts + self.faults.encoder_offset_counts
+        """Position actual from the motor's encoder count (the plant's, in the cart's
+        direction; the motor's own is reversed if ``mirrored``): injected offset added,
+        the count at the last power-up subtracted, polarity 0x607E applied, wrapped to
+        int32."""
+        raw = self._motor_sign * counts + self.faults.encoder_offset_counts
         self._encoder_raw = raw
-        c = raw - self._encoder_home
+        c = self._polarity_sign * (raw - self._encoder_home)
         self.position_counts = ((c + 0x80000000) & 0xFFFFFFFF) - 0x80000000
 
     def apply_sync_rpdos(self, sync_cob: int) -> None:
@@ -282,7 +310,7 @@ class SimulatedEpos3:
         """Recompute the torque acting on the plant from state, mode and targets."""
         limited = False
         torque = 0.0
-        if self.state == State.OPERATION_ENABLED:
+        if self.state == State.OPERATION_ENABLED and not self._not_following:
             mode = self.mode
             if mode == MODE_CST:
                 torque = self.target_permille * self.nm_per_permille
@@ -299,12 +327,12 @@ class SimulatedEpos3:
             if torque > limit or torque < -limit:
                 limited = True
                 torque = limit if torque > 0.0 else -limit
-        self.torque_nm = torque
+        self.torque_nm = self._sign * torque  # on the plant, in the cart's direction
         self.torque_permille = _clamp(round(torque * self._permille_per_nm), _I16_MIN, _I16_MAX)
         self.current_ma = _clamp(round(torque * self._ma_per_nm), _I16_MIN, _I16_MAX)
         if limited != self.limited:
             self.limited = limited
-            self._refresh_statusword()
+            self.refresh_statusword()
 
     def set_scales(
         self, rated_mnm: int, kt_unm_per_a: int, max_permille: int, current_limit_ma: int = 0
@@ -339,11 +367,26 @@ class SimulatedEpos3:
         self.state = new
         if new == State.QUICK_STOP_ACTIVE:
             self._qs_start_ns = self.clock.time_ns
-        self._refresh_statusword()
+        self.refresh_statusword()
         self.update_torque()
 
-    def _refresh_statusword(self) -> None:
-        self.statusword = statusword(self.state, SW_INTERNAL_LIMIT if self.limited else 0)
+    def refresh_statusword(self) -> None:
+        extra = SW_INTERNAL_LIMIT if self.limited else 0
+        cst_enabled = self.state == State.OPERATION_ENABLED and self.mode == MODE_CST
+        if cst_enabled and not self._not_following:
+            extra |= SW_FOLLOWS
+        self.statusword = statusword(self.state, extra)
+
+    def set_polarity(self, polarity: int) -> None:
+        """0x607E: 0 normal, 0xC0 reversed (position, velocity and torque)."""
+        self._polarity_sign = -1 if polarity & 0xC0 else 1
+        self._sign = self._motor_sign * self._polarity_sign
+        self.latch_encoder_again()
+
+    def latch_encoder_again(self) -> None:
+        """Position actual from the last raw count under the current polarity."""
+        c = self._polarity_sign * (self._encoder_raw - self._encoder_home)
+        self.position_counts = ((c + 0x80000000) & 0xFFFFFFFF) - 0x80000000
 
     def _quick_stop_done(self) -> bool:
         """Has the quick stop finished? Options 5..8 hold it; 0 ends it at once; otherwise
@@ -440,7 +483,7 @@ class SimulatedEpos3:
             self.history.clear()
             self.limited = False
             self.state = State.NOT_READY_TO_SWITCH_ON
-            self._refresh_statusword()
+            self.refresh_statusword()
             self.torque_nm = 0.0
             if not self.config.absolute_encoder:  # an incremental count starts at 0
                 self._encoder_home = self._encoder_raw

@@ -49,7 +49,8 @@ logger = logging.getLogger(__name__)
 
 _MODES = (10, -3)  # CST and maxon current mode: the torque modes the simulation has
 _RPDO_COMM, _RPDO_MAP, _TPDO_COMM, _TPDO_MAP = 0x1400, 0x1600, 0x1800, 0x1A00
-_APPLICATION = (0x6007, 0x605A, 0x6072, 0x6076, 0x6410)
+_APPLICATION = (0x6007, 0x605A, 0x6072, 0x6076, 0x6410, 0x60C2)
+_POLARITIES = (0x00, 0xC0)  # normal, reversed (position and velocity bits together)
 _Callback = Callable[[int, bytes | bytearray, float], None]
 _Data = bytes | bytearray
 
@@ -201,14 +202,24 @@ class ObjectGlue:
         d.abort_option = self.value(0x6007)
         d.quick_stop_option = self.value(0x605A)
         d.mode = self.value(0x6060)
+        if 0x607E in self.od:
+            d.set_polarity(self.value(0x607E))
+        if 0x60C2 in self.od:
+            d.interpolation_period_s = self.value(0x60C2, 1) * 10.0 ** self.value(0x60C2, 2)
+        d.refresh_statusword()  # bit 12 depends on the mode
         d.update_torque()
 
     def load_communication(self) -> None:
         """Caches of the communication objects: SYNC, EMCY, heartbeats, PDOs."""
         self._load_cob_ids()
+        self._load_cycle_period()
         self._load_heartbeat_producer()
         self._load_heartbeat_consumers()
         self.rebuild_pdos()
+
+    def _load_cycle_period(self) -> None:
+        if 0x1006 in self.od:
+            self.d.cycle_period_us = self.value(0x1006)
 
     def _load_cob_ids(self) -> None:
         d = self.d
@@ -330,8 +341,20 @@ class ObjectGlue:
             if value not in _MODES:
                 raise SdoAbortedError(ABORT_VALUE_RANGE)
             self._store_then(index, subindex, data, self.load_application)
+        elif index == 0x607E:
+            if d.state == State.OPERATION_ENABLED:
+                raise SdoAbortedError(ABORT_DEVICE_STATE)  # the motor would reverse under way
+            if value not in _POLARITIES:
+                raise SdoAbortedError(ABORT_VALUE_RANGE)  # one bit alone: see the drive
+            self._store_then(index, subindex, data, self.load_application)
+        elif index == 0x60C2:
+            if (subindex == 1 and value == 0) or (subindex == 2 and not -6 <= value <= -3):
+                raise SdoAbortedError(ABORT_VALUE_RANGE)  # 1..255 × 10^-6..10^-3 s
+            self._store_then(index, subindex, data, self.load_application)
         elif index in _APPLICATION:
             self._store_then(index, subindex, data, self.load_application)
+        elif index == 0x1006:
+            self._store_then(index, subindex, data, self._load_cycle_period)
         elif index == 0x1003:
             if value != 0:
                 raise SdoAbortedError(ABORT_VALUE_RANGE)  # only 0 (clear) may be written
