@@ -23,6 +23,7 @@ from dmcd.runtime.backends import configure_over_sdo, open_backend
 from dmcd.runtime.simulate import simulate
 from dmcd.schema import Config
 from dmcd.sim import SimDriveConfig, SimulatedCart
+from dmcd.trajectory import plan
 
 T = 1e-3
 UM = 1e-6
@@ -362,6 +363,119 @@ def test_remote_and_extended_frames_are_counted_not_decoded(channel: str) -> Non
         fb = backend.sync(0.0)
         assert not fb.ok
         assert backend.anomalies["remote_or_extended_frame"] == 2
+    finally:
+        backend.bus.shutdown()
+        drive.shutdown()
+
+
+# -- polarity and statusword bit 12 -------------------------------------------------------
+
+
+def test_a_mirror_mounted_motor_with_polarity_reversed_runs_as_an_unmirrored_one() -> None:
+    """drives.polarity [normal, reversed]: the simulated cart has motor b mounted mirror-
+    wise (its counts and torque run against the cart's direction), 0x607E = 0xC0 on node
+    2 turns them back: the run is bit for bit the unmirrored one."""
+    plain = simulate(Config(), 0.0501, 0.05, 0.4)
+    mirrored = simulate(apply_overrides(Config(), ["drives.polarity=[normal,reversed]"]),
+                        0.0501, 0.05, 0.4)  # fmt: skip
+    assert mirrored.metrics["fault"] is None
+    assert [tuple(map(float.hex, r)) for r in mirrored.rows] == [
+        tuple(map(float.hex, r)) for r in plain.rows
+    ]
+
+
+def test_a_mirror_mounted_motor_without_polarity_is_caught(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The same cart with drives.polarity left normal: motor b reads and pushes the
+    wrong way; the daemon's supervisor sees the position far off at once (the mean of
+    +x and −x) and faults; the cart never gets where it should."""
+    import dmcd.runtime.backends as backends
+    from dmcd.runtime.runner import COLUMNS, Runner
+    from dmcd.runtime.simulate import build_loop
+    from dmcd.runtime.supervisor import Supervisor
+    from dmcd.runtime.telemetry import Telemetry
+
+    class MirroredB(SimulatedCart):
+        def __init__(self, *args: object, **kwargs: object) -> None:
+            kwargs["mirrored"] = (False, True)
+            super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(backends, "SimulatedCart", MirroredB)
+    cfg = Config()
+    backend = open_backend(cfg, 0.05)
+    try:
+        assert backend.sim is not None
+        a, b = backend.sim.drives
+        assert a.position_counts == -b.position_counts != 0  # motor b reads the other way
+        supervisor = Supervisor(cfg.supervisor, cfg.move.vmax,
+                                cfg.drives.mechanics().metres_per_count, T, -1.0, 1.0)  # fmt: skip
+        runner = Runner(build_loop(cfg), backend.drives, T, Telemetry(COLUMNS, 64),
+                        supervisor=supervisor)  # fmt: skip
+        runner.supervise = True  # as the daemon does while the drives are enabled
+        runner.moving = True
+        loop = runner.loop
+        run_cycles(backend, runner, 5)
+        x = loop.x_meas  # the mean of +x and −x: about 0, where the cart is at 0.05 m
+        assert abs(x) < 1e-3
+        traj = plan(x, x + 0.01, cfg.move.limits(), cfg.move.profile)
+        loop.follow(traj, 5 * T, 5 * T + traj.duration, x + 0.01)
+        run_cycles(backend, runner, 1000, 5)
+        assert runner.report is not None, "a cart with a motor pushing the wrong way moved"
+        assert abs(backend.sim.cart.x_m - 0.05) < 1e-3  # the motors work against each other
+    finally:
+        backend.close()
+
+
+def test_bit_12_clear_in_operation_enabled_is_a_latched_fault_after_the_grace() -> None:
+    backend = open_backend(Config(), 0.05)
+    try:
+        assert backend.sim is not None and backend.bus is not None
+        assert all(d.statusword & 0x1000 for d in backend.bus.drives)  # enabled: following
+        runner = runner_on(backend)
+        run_cycles(backend, runner, 20)
+        backend.sim.drives[1].faults.not_following = True
+        grace = Config().drives.max_missed_feedback
+        run_cycles(backend, runner, grace, 20)  # grace TPDOs with bit 12 clear: tolerated
+        assert backend.bus.fault is None
+        run_cycles(backend, runner, 1, 20 + grace)
+        fault = backend.bus.fault
+        assert fault is not None and fault.startswith("node 2: Operation enabled but not "
+                                                      "following the torque target")  # fmt: skip
+        assert f"bit 12 clear for {grace + 1} cycles" in fault
+        assert backend.bus.fault_kind == "drive"
+        run_cycles(backend, runner, 20, 22 + grace)
+        assert all(d.state != cia402.State.OPERATION_ENABLED for d in backend.sim.drives)
+    finally:
+        backend.close()
+
+
+def test_enable_waits_for_bit_12_in_cst(channel: str) -> None:
+    """A drive in Operation enabled that does not follow is not enabled for the master:
+    the enable waits for bit 12; one that never sets it ends in the latched fault that
+    says so, both drives walked back down, and the enable failing."""
+    from dmcd.runtime.backends import enable
+
+    backend, drive = scripted(channel)
+    try:
+        state = cia402.State.SWITCH_ON_DISABLED
+        last = 0
+
+        def answer() -> None:
+            nonlocal state, last
+            while (msg := drive.recv(0.0)) is not None:  # the master's last RPDOs, SYNC
+                if msg.arbitration_id == 0x201:
+                    cw = RPDO1.unpack(msg.data)[0]
+                    state = cia402.drive_transition(state, cw, last)
+                    last = cw
+            for node in (1, 2):  # Operation enabled, but bit 12 never comes
+                drive.send_now(tpdo(node, cia402.statusword(state), 0))
+
+        backend.pump = answer
+        with pytest.raises(DriveSetupError, match="not Operation enabled after 20 cycles"):
+            enable(backend, 20, T)
+        assert backend.fault is not None and "not following the torque target" in backend.fault
+        assert state == cia402.State.SWITCH_ON_DISABLED
     finally:
         backend.bus.shutdown()
         drive.shutdown()

@@ -163,3 +163,78 @@ def test_after_reset_communication_the_set_up_must_be_written_again(rig: Rig) ->
     rig.configure(setup_of(1))  # set up again: everything back and read back
     watches = rig.sim.drives[0].watches  # looked up again: mypy narrowed the old one to ()
     assert [w.producer for w in watches] == [MASTER] and drive.hb_period_ns == 50_000_000
+
+
+# -- the cycle's period and the polarity ---------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("period_us", "expected"),
+    [(1000, (1, -3)), (2000, (2, -3)), (500, (5, -4)), (2500, (25, -4)), (250, (25, -5)),
+     (100_000, (100, -3)), (10, (1, -5)), (7, (7, -6))],
+)  # fmt: skip
+def test_interpolation_period_is_value_times_ten_to_the_index(
+    period_us: int, expected: tuple[int, int]
+) -> None:
+    from dmcd.drives.epos3 import interpolation_period
+
+    value, index = interpolation_period(period_us)
+    assert (value, index) == expected
+    assert value * 10.0**index == pytest.approx(period_us * 1e-6, rel=1e-12)
+
+
+def test_a_period_0x60c2_cannot_carry_is_refused() -> None:
+    from dmcd.drives.epos3 import interpolation_period
+
+    with pytest.raises(ValueError, match="333 µs"):
+        interpolation_period(333)
+
+
+def test_period_and_polarity_are_written_read_back_and_held(rig: Rig) -> None:
+    from dmcd.drives.epos3 import POLARITY_REVERSED
+
+    rig.configure(setup_of(1, period_us=2000))
+    rig.configure(setup_of(2, period_us=2000, polarity=POLARITY_REVERSED))
+    requests = _sdo_requests(rig.frames(), 2)
+    for obj in ((0x1006, 0), (0x60C2, 1), (0x60C2, 2), (0x607E, 0)):
+        written = requests.index(("write", *obj))
+        assert ("read", *obj) in requests[written:], f"0x{obj[0]:04X}:{obj[1]} not read back"
+    a, b = rig.sim.drives
+    assert (a.cycle_period_us, b.cycle_period_us) == (2000, 2000)
+    assert a.interpolation_period_s == b.interpolation_period_s == pytest.approx(0.002)
+    assert (a.glue.value(0x607E), b.glue.value(0x607E)) == (0, 0xC0)
+
+
+def test_a_polarity_the_drive_ignores_fails_the_set_up_naming_it(rig: Rig) -> None:
+    from dmcd.drives.epos3 import POLARITY_REVERSED
+
+    rig.sim.drives[0].faults.ignore_sdo_writes = frozenset({(0x607E, 0)})
+    with pytest.raises(DriveSetupError) as failed:
+        rig.configure(setup_of(1, polarity=POLARITY_REVERSED))
+    assert str(failed.value) == "node 1: read-back: 0x607E:0 Polarity: wrote 192, read 0"
+
+
+def test_the_drive_refuses_a_half_polarity(rig: Rig) -> None:
+    """Position reversed but not velocity (0x80) or the reverse (0x40): refused with an
+    SDO abort (value range), which the set-up reports naming node, step and object."""
+    with pytest.raises(DriveSetupError, match=r"node 1: polarity: writing 0x607E:0 = 128"):
+        rig.configure(setup_of(1, polarity=0x80))
+
+
+def test_reset_communication_keeps_0x60c2_and_polarity_and_drops_0x1006(rig: Rig) -> None:
+    """0x1006 is in the communication area (back to 0 on reset communication), 0x60C2 and
+    0x607E in the application area (kept; reset node puts them back)."""
+    from dmcd.drives.epos3 import POLARITY_REVERSED
+
+    node = rig.configure(setup_of(1, period_us=2000, polarity=POLARITY_REVERSED))
+    node.nmt.send_command(0x82)
+    rig.sim.start_thread()
+    try:
+        assert node.sdo.upload(0x1006, 0) == b"\0\0\0\0"
+        assert node.sdo.upload(0x60C2, 1) == b"\x02"
+        assert node.sdo.upload(0x607E, 0) == b"\xc0"
+    finally:
+        rig.sim.stop_thread()
+    rig.sim.drives[0].reboot()  # reset node: every object to its power-on value
+    drive = rig.sim.drives[0]
+    assert drive.glue.value(0x607E) == 0 and drive.glue.value(0x60C2, 2) == -3

@@ -815,3 +815,81 @@ def test_config_validation() -> None:
             SimulatedCart(bus, CartParams(), 0.0, -1.0)
     finally:
         bus.shutdown()
+
+
+# -- statusword bit 12 and polarity --------------------------------------------------------
+
+
+def test_bit_12_drive_follows_the_command_value_in_cst_only(running: RawMaster) -> None:
+    """CiA 402, cyclic synchronous modes: bit 12 set in Operation enabled while the drive
+    follows the master's target, clear otherwise; maxon's current mode does not have it."""
+    m, drive = running, running.sim.drives[0]
+    assert decode(drive.statusword) == State.OPERATION_ENABLED
+    assert drive.statusword & 0x1000 and drive.torque_nm == pytest.approx(0.2)
+    drive.faults.not_following = True  # a halt input, a safety function
+    tpdo = _by_cob(m.sync(), 0x181)[0]
+    status = TPDO1.unpack(tpdo.data)[0]
+    assert decode(status) == State.OPERATION_ENABLED and not status & 0x1000
+    assert drive.torque_nm == 0.0  # it does not follow: no torque
+    drive.faults.not_following = False
+    m.send(0x201, RPDO1.pack(0x0F, 800))
+    status = TPDO1.unpack(_by_cob(m.sync(), 0x181)[0].data)[0]
+    assert status & 0x1000 and drive.torque_nm == pytest.approx(0.2)
+    m.send(0x201, RPDO1.pack(0x07, 0))  # disable operation: switched on, no bit 12
+    m.sync()
+    status = TPDO1.unpack(_by_cob(m.sync(), 0x181)[0].data)[0]
+    assert decode(status) == State.SWITCHED_ON and not status & 0x1000
+
+
+def test_bit_12_is_not_set_in_current_mode(master: RawMaster) -> None:
+    master.write(1, 0x6060, 0, -3, 1)
+    master.enable_by_sdo(1)
+    assert not master.read(1, 0x6041) & 0x1000
+
+
+def test_a_mirrored_motor_with_polarity_reversed_behaves_as_an_unmirrored_one(
+    sim_bus: tuple[str, can.BusABC],
+) -> None:
+    """Motor a mounted mirror-wise: its counts and its torque run against the cart's
+    direction until 0x607E = 0xC0, then both drives read and push alike."""
+    m = RawMaster(*sim_bus, mirrored=(True, False))
+    try:
+        a, b = m.sim.drives
+        counts = m.sim.cart.encoder_counts()
+        assert a.position_counts == -counts[0] and b.position_counts == counts[1]
+        with pytest.raises(SdoAbort) as half:
+            m.write(1, 0x607E, 0, 0x40, 1)  # velocity reversed alone: refused
+        assert half.value.code == 0x06090030
+        m.write(1, 0x607E, 0, 0xC0, 1)
+        assert a.position_counts == counts[0]
+        for node in (1, 2):
+            m.write(node, 0x6060, 0, 10, 1)  # CST
+            m.enable_by_sdo(node)
+            m.write(node, 0x6071, 0, 400, 2)
+        assert a.torque_nm == b.torque_nm == pytest.approx(0.1)  # on the plant, same way
+        assert m.read(1, 0x6077, signed=True) == m.read(2, 0x6077, signed=True) == 400
+        with pytest.raises(SdoAbort) as enabled:
+            m.write(1, 0x607E, 0, 0, 1)  # never while the motor is driven
+        assert enabled.value.code == 0x08000022
+        for _ in range(50):
+            m.sync()
+        assert a.position_counts == pytest.approx(b.position_counts, abs=200)
+        assert a.position_counts > counts[0] + 100  # both moved the cart forwards
+        assert a.velocity_rpm > 0 and b.velocity_rpm > 0
+    finally:
+        m.close()
+
+
+def test_a_mirrored_motor_with_normal_polarity_pushes_the_other_way(
+    sim_bus: tuple[str, can.BusABC],
+) -> None:
+    m = RawMaster(*sim_bus, mirrored=(True, False))
+    try:
+        a, b = m.sim.drives
+        for node in (1, 2):
+            m.write(node, 0x6060, 0, 10, 1)  # CST
+            m.enable_by_sdo(node)
+            m.write(node, 0x6071, 0, 400, 2)
+        assert a.torque_nm == -b.torque_nm == pytest.approx(-0.1)
+    finally:
+        m.close()
