@@ -238,3 +238,16 @@ def test_reset_communication_keeps_0x60c2_and_polarity_and_drops_0x1006(rig: Rig
     rig.sim.drives[0].reboot()  # reset node: every object to its power-on value
     drive = rig.sim.drives[0]
     assert drive.glue.value(0x607E) == 0 and drive.glue.value(0x60C2, 2) == -3
+
+
+def test_a_drive_without_0x607e_runs_normal_polarity_only(rig: Rig) -> None:
+    """A CiA 402 drive without the polarity object (an EPOS2 has none): normal polarity
+    sets up (nothing to write), reversed fails naming the object."""
+    from dmcd.drives.epos3 import POLARITY_REVERSED
+
+    for drive in rig.sim.drives:
+        del drive.node.object_dictionary[0x607E]
+    rig.configure(setup_of(1))
+    assert rig.sim.drives[0].nmt_state == 0x05
+    with pytest.raises(DriveSetupError, match=r"node 2: polarity: writing 0x607E:0 = 192"):
+        rig.configure(setup_of(2, polarity=POLARITY_REVERSED))

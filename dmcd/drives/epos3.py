@@ -82,6 +82,7 @@ class Epos3Setup:
     polarity: int = 0  # 0x607E: 0 normal, POLARITY_REVERSED for a mirror-mounted motor
 
 
+ABORT_NO_OBJECT = 0x06020000  # SDO abort: the object does not exist in the dictionary
 POLARITY_REVERSED = 0xC0
 """0x607E bits 7 (position) and 6 (velocity) (CiA 402: 1 = multiply by −1; verified on
 Synapticon's published 0x607E). CiA 402 has no torque bit: both are written, and whether
@@ -123,6 +124,20 @@ class _Sdo:
             return struct.unpack_from(fmt, data)[0]
         except (canopen.SdoAbortedError, canopen.SdoCommunicationError, struct.error) as exc:
             raise self._fail(f"reading 0x{index:04X}:{sub}", exc) from exc
+
+    def write_unless_absent(self, index: int, sub: int, fmt: str, value: int) -> bool:
+        """``write``, but False (nothing written, nothing to read back) when the drive
+        has no such object (SDO abort 0x06020000)."""
+        try:
+            self.node.sdo.download(index, sub, struct.pack(fmt, value))
+        except canopen.SdoAbortedError as exc:
+            if exc.code == ABORT_NO_OBJECT:
+                return False
+            raise self._fail(f"writing 0x{index:04X}:{sub} = {value}", exc) from exc
+        except (canopen.SdoCommunicationError, struct.error) as exc:
+            raise self._fail(f"writing 0x{index:04X}:{sub} = {value}", exc) from exc
+        self.written[(index, sub)] = (fmt, value)
+        return True
 
     def write(self, index: int, sub: int, fmt: str, value: int) -> None:
         try:
@@ -247,7 +262,10 @@ def configure(
     sdo.write(0x1017, 0, "<H", setup.drive_heartbeat_ms)
     sdo.write(0x6007, 0, "<h", ABORT_OPTION[setup.abort_connection])
     step("polarity")
-    sdo.write(0x607E, 0, "<B", setup.polarity)
+    if setup.polarity:
+        sdo.write(0x607E, 0, "<B", setup.polarity)
+    else:  # a drive without 0x607E (e.g. an EPOS2) can only run normal polarity
+        sdo.write_unless_absent(0x607E, 0, "<B", 0)
     step("mode of operation")
     mode = MODE_CST if setup.mode == "cst" else MODE_CURRENT
     sdo.write(0x6060, 0, "<b", mode)

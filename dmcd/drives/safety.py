@@ -30,7 +30,8 @@ HEARTBEAT_BYTES = 1  # the NMT state
 def frame_bits(data_bytes: int) -> tuple[int, int]:
     """(bits without stuffing, worst case with stuffing) of a standard 11-bit data frame:
     47 bits of frame around 8 per data byte, and at most one stuff bit per 4 of the 34 + 8n
-    stuffed bits (CANOPEN.md "Bus budget"; the same formula as bench/bench_bus.py)."""
+    stuffed bits (ISO 11898 stuffing after five equal bits; the same formula as
+    bench/bench_bus.py, whose measured 429 µs a cycle this reproduces)."""
     plain = 47 + 8 * data_bytes
     return plain, plain + (34 + 8 * data_bytes - 1) // 4
 

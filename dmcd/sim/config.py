@@ -103,8 +103,9 @@ class Faults:
     """Fault injection (for the reliability tests); set the fields at any time.
 
     Each field says what the simulated drive does, what a real EPOS3 does in that case,
-    and what the master sees. "CANOPEN.md" is /work/shared/CANOPEN.md. None of them is
-    cleared by ``reboot()`` or an NMT reset: they are the test's, not the drive's.
+    and what the master sees. "CANOPEN.md" names the notes of public CiA 301/402 and
+    EPOS facts they were written from. None of them is cleared by ``reboot()`` or an
+    NMT reset: they are the test's, not the drive's.
 
     ``drop_tpdos`` (int, counts down): the next N TPDO frames due are not sent (counted in
     ``SimulatedEpos3.dropped_tpdos``). A real drive loses a TPDO when it missed the SYNC
