@@ -36,27 +36,23 @@ NowNs = Callable[[], int]
 SleepUntilNs = Callable[[int], None]
 
 
-def sleep_until_ns(deadline_ns: int) -> None:
-    """Sleep to an absolute CLOCK_MONOTONIC deadline (``clock_nanosleep`` with
-    TIMER_ABSTIME where there is one, else ``time.sleep`` on the remainder)."""
-    nanosleep = getattr(time, "clock_nanosleep", None)
-    if nanosleep is not None:  # pragma: no cover - Python builds with it are rare
-        nanosleep(time.CLOCK_MONOTONIC, time.TIMER_ABSTIME, deadline_ns)  # type: ignore[attr-defined]
-        return
-    remaining = deadline_ns - time.monotonic_ns()
-    if remaining > 0:
-        time.sleep(remaining * 1e-9)
+def default_sleeper() -> SleepUntilNs:
+    """The cycle's own: ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)``, else
+    ``time.sleep`` on what remains (``dmcd.runtime.clock``)."""
+    from dmcd.runtime.clock import clock_nanosleep_sleeper, relative_sleeper
+
+    return clock_nanosleep_sleeper() or relative_sleeper(time.monotonic_ns)
 
 
 class Pacer:
     """Absolute deadlines ``t0 + k·T``; ``None`` for ``now_ns`` paces nothing (lockstep)."""
 
     def __init__(
-        self, period_s: float, now_ns: NowNs | None, sleep: SleepUntilNs = sleep_until_ns
+        self, period_s: float, now_ns: NowNs | None, sleep: SleepUntilNs | None = None
     ) -> None:
         self.period_ns = round(period_s * 1e9)
         self.now_ns = now_ns
-        self.sleep = sleep
+        self.sleep = sleep if sleep is not None or now_ns is None else default_sleeper()
         self.next_ns = 0 if now_ns is None else now_ns()
 
     def wait(self) -> None:
@@ -66,6 +62,7 @@ class Pacer:
             return
         now = self.now_ns()
         if self.next_ns > now:
+            assert self.sleep is not None
             self.sleep(self.next_ns)
         else:
             while self.next_ns + self.period_ns <= now:
