@@ -87,6 +87,8 @@ def run_sim_drives(args: argparse.Namespace) -> int:
         SimDriveConfig(rated_torque_nm=d.rated_torque_nm,
                        torque_constant_nm_per_a=d.torque_constant_nm_per_a),
         time_source=lambda: now_s[0],  # each SYNC and idle tick: the periods elapsed
+        # the simulated cart has its motors mounted as the configuration says
+        mirrored=(d.polarity[0] == "reversed", d.polarity[1] == "reversed"),
     )  # fmt: skip
     last_frame_wall = last_heartbeat_wall = time.time()  # kernel receive times (wall clock)
     sent_emcy: list[tuple[float, int, bytes]] = []

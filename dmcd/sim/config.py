@@ -103,8 +103,9 @@ class Faults:
     """Fault injection (for the reliability tests); set the fields at any time.
 
     Each field says what the simulated drive does, what a real EPOS3 does in that case,
-    and what the master sees. "CANOPEN.md" is /work/shared/CANOPEN.md. None of them is
-    cleared by ``reboot()`` or an NMT reset: they are the test's, not the drive's.
+    and what the master sees. "CANOPEN.md" names the notes of public CiA 301/402 and
+    EPOS facts they were written from. None of them is cleared by ``reboot()`` or an
+    NMT reset: they are the test's, not the drive's.
 
     ``drop_tpdos`` (int, counts down): the next N TPDO frames due are not sent (counted in
     ``SimulatedEpos3.dropped_tpdos``). A real drive loses a TPDO when it missed the SYNC
@@ -136,6 +137,13 @@ class Faults:
     dead. The master sees no frame on 0x700 + node for longer than its own timeout for
     that drive (e.g. 1.5 × the 0x1017 it wrote): "drive heartbeat lost".
 
+    ``not_following`` (bool): in Operation enabled the drive stops following the torque
+    target (no torque) and clears statusword bit 12 in CST, "drive follows the command
+    value" (CiA 402: clear when a local reason, a halt input or a safety function, keeps
+    the drive from following the master's target). The state stays Operation enabled.
+    The master sees bit 12 clear in the TPDO (``dmcd.drives.canopen_backend`` latches a
+    fault after a few).
+
     ``ignore_sdo_writes`` (frozenset of (index, sub)): an SDO download to one of these
     objects is answered with a normal download confirmation (0x60) but neither stored
     nor acted upon; canopen's own checks (object exists, writable, length) still abort
@@ -149,6 +157,7 @@ class Faults:
     freeze_encoder: bool = False
     encoder_offset_counts: int = 0
     mute_heartbeat: bool = False
+    not_following: bool = False
     ignore_sdo_writes: frozenset[tuple[int, int]] = frozenset()
 
 
