@@ -2,7 +2,7 @@
 # Bring the interface up first (the system does, not dmcd):
 #   ip link set can0 up type can bitrate 1000000
 # Every key not given here takes the built-in default (config/sim.yaml spells them out).
-# The mechanics below are the reference cart of SPEC §6: measure yours and set them.
+# The mechanics below are the reference cart of docs/model.md §6: measure yours and set them.
 
 drives:
   bus: socketcan

@@ -1,4 +1,4 @@
-# dmcd configuration for the simulated reference cart (SPEC §6): the gains behind the
+# dmcd configuration for the simulated reference cart (docs/model.md §6): the gains behind the
 # README's results. Every key is optional (the built-in defaults are these values) and
 # any value can be overridden on the command line: --set split.eps_bw=0
 
@@ -13,7 +13,7 @@ move:
   jmax: 0.03
   smax: 0.1
 
-# the control law, in forces at the cart (N; SPEC §4). scheme: ppi | ppipi | ffpid;
+# the control law, in forces at the cart (N; docs/model.md §4). scheme: ppi | ppipi | ffpid;
 # antiwindup: conditioned | conditional | off. compliance_m_per_n = 1/(2k): the motors
 # lead the cart by F/2k through the two gear contacts in parallel (k = 1e6 N/m).
 controller:
@@ -64,7 +64,7 @@ controller:
       kd: 0.0
       n: 100.0
 
-# the C^N torque split (SPEC §2): eps_th on the position error to the target (m),
+# the C^N torque split (docs/model.md §2): eps_th on the position error to the target (m),
 # eps_bw the full preload T_a - T_b at rest (N·m)
 split:
   enabled: true
@@ -112,7 +112,7 @@ drives:
   torque_delay_cycles: 1
   linear_scale_resolution_m: 0.0
 
-# the simulated reference cart of SPEC §6 (only the simulation reads this section)
+# the simulated reference cart of docs/model.md §6 (only the simulation reads this section)
 plant:
   mass_kg: 8.0
   pinion_radius_m: 0.01

@@ -30,7 +30,7 @@ CSV_DEFAULT_SAMPLES = 1000
 PLOT_SUFFIXES = (".png", ".svg", ".pdf")
 
 FIG3 = {"x0": 0.05, "x1": 0.10, "vmax": 0.04, "amax": 0.02, "jmax": 0.03, "smax": 0.1}
-"""The seed's Figure 3 move in SI (SPEC §3, §6): the defaults of ``dmcd plan``."""
+"""The seed's Figure 3 move in SI (docs/model.md §3, §6): the defaults of ``dmcd plan``."""
 
 OPTION_OF_FIELD = {
     "x0": "--from",

@@ -274,6 +274,19 @@ SUFFIX_UNITS: Sequence[tuple[str, Unit]] = (
 )
 
 
+RELABELLED: Final = (("_ns", "_us"),)
+"""Suffixes whose values are shown in another unit: the label takes the suffix of the unit
+shown, so that ``jitter_p50_ns`` reads ``jitter_p50_us  57.123 µs``, never ns beside µs."""
+
+
+def shown_key(key: str) -> str:
+    """``key`` as labelled beside its value in the display unit of :func:`unit_of`."""
+    for suffix, shown in RELABELLED:
+        if key.lower().endswith(suffix):
+            return key[: -len(suffix)] + shown
+    return key
+
+
 def unit_of(key: str) -> Unit | None:
     """The display of quantity ``key``, or None for a plain number."""
     name = key.lower()
@@ -337,13 +350,13 @@ def _block(value: Any) -> bool:
 def render(mapping: Mapping[str, Any], indent: int = 0) -> list[str]:
     """Every key of ``mapping`` on its own line, nested objects and lists indented."""
     pad = "  " * indent
-    width = min(max((len(str(k)) for k in mapping), default=0), 24)
+    width = min(max((len(shown_key(str(k))) for k in mapping), default=0), 24)
     lines: list[str] = []
     for key, value in mapping.items():
         label = str(key)
         if not _block(value):
             shown = "none" if value == {} else quantity(label, value)
-            lines.append(f"{pad}{label:<{width}}  {shown}")
+            lines.append(f"{pad}{shown_key(label):<{width}}  {shown}")
         elif isinstance(value, dict):
             lines.append(f"{pad}{label}")
             lines.extend(render(value, indent + 1))
@@ -378,7 +391,7 @@ def status_line(result: Any) -> str:
     for key in keys:
         value = result[key]
         shown = scalar(value) if _block(value) else quantity(key, value)
-        parts.append(shown if key == "state" else f"{key} {shown}")
+        parts.append(shown if key == "state" else f"{shown_key(key)} {shown}")
     return "  ".join(parts) if parts else "ok"
 
 
@@ -387,7 +400,7 @@ def summary(result: Any) -> str:
     if result is None or result is True or result == {} or result == "ok":
         return "ok"
     if isinstance(result, dict):
-        return "  ".join(f"{k} {quantity(k, v)}" for k, v in result.items())
+        return "  ".join(f"{shown_key(k)} {quantity(k, v)}" for k, v in result.items())
     return scalar(result)
 
 
@@ -434,7 +447,7 @@ class TelemetryTable:
         titles = []
         for name in self.fields:
             unit = unit_of(name)
-            titles.append(f"{name} [{unit.unit}]" if unit else name)
+            titles.append(f"{shown_key(name)} [{unit.unit}]" if unit else name)
         self.titles = tuple(titles)
         self.widths = tuple(max(len(t), self.MIN_WIDTH) for t in titles)
 

@@ -14,7 +14,7 @@ PROPERTY = settings(
     max_examples=300, derandomize=True, deadline=None, suppress_health_check=[HealthCheck.too_slow]
 )
 
-# The CANOPEN.md table: state -> (mask, value).
+# The docs/canopen.md table: state -> (mask, value).
 TABLE = {
     State.NOT_READY_TO_SWITCH_ON: (0x4F, 0x00),
     State.SWITCH_ON_DISABLED: (0x4F, 0x40),

@@ -1,7 +1,7 @@
 """The control core (cascade, schedule, feed-forward, loop) and the shell pieces around it.
 
 Pure unit tests with synthetic inputs, plus short lockstep runs of the runner on the
-direct backend (SPEC §2, §4; DESIGN "the cycle").
+direct backend (docs/model.md §2, §4).
 """
 
 from __future__ import annotations
@@ -462,7 +462,7 @@ def test_first_step_holds_the_measured_position() -> None:
     assert loop.x_hat == pytest.approx(x, rel=1e-15)
     assert math.isfinite(tau_a) and math.isfinite(tau_b)
     assert loop.u_nm == pytest.approx(0.0, abs=1e-12)
-    # zero error: the full preload, T_a − T_b = eps_bw (SPEC §2, at rest T_a = −T_b = ε_bw/2)
+    # zero error: the full preload, T_a − T_b = eps_bw (model.md §2: T_a = −T_b = ε_bw/2)
     assert tau_a - tau_b == pytest.approx(0.05, rel=1e-12)
     assert loop.preload_nm == 0.05
     assert tau_a == pytest.approx(0.025, abs=1e-12) and tau_b == pytest.approx(-0.025, abs=1e-12)
@@ -531,7 +531,7 @@ def test_split_against_target_or_trajectory_mid_move() -> None:
             k += 1
         preloads[reference] = seen
     # mid-move the cart is 25 mm from the target: in step against the target (fast),
-    # opposed against the trajectory it tracks to within a count (SPEC §2)
+    # opposed against the trajectory it tracks to within a count (docs/model.md §2)
     assert preloads["target"][-1] == 0.0
     assert preloads["trajectory"][-1] == pytest.approx(0.05, rel=1e-3)
     assert preloads["target"][0] == 0.0  # 5 cm away at the start already

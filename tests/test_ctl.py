@@ -407,6 +407,29 @@ def test_status_for_people(server: FakeServer, capsys: pytest.CaptureFixture[str
     assert any(line.split() == ["enabled", "yes"] for line in lines)
 
 
+def test_status_labels_nanosecond_statistics_by_the_unit_shown(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The daemon's cycle statistics come in ns and are shown in µs: the label says µs."""
+    cycle = {"cycles": 1200, "jitter_p50_ns": 57123.0, "compute_p99_ns": 441900, "skipped": 3}
+    server.replies["status"] = Reply({"state": "holding", "cycle": cycle})
+    status, out, err = at(server, capsys, "status")
+    assert (status, err) == (0, "")
+    lines = [line.split() for line in out.splitlines()]
+    assert ["jitter_p50_us", "57.123", "µs"] in lines
+    assert ["compute_p99_us", "441.900", "µs"] in lines
+    assert ["skipped", "3"] in lines and ["cycles", "1200"] in lines
+    assert "_ns" not in out
+    status, out, err = at(server, capsys, "--json", "status")
+    assert json.loads(out)["cycle"] == cycle  # the JSON keeps the daemon's keys and units
+
+
+def test_watch_titles_a_nanosecond_field_by_the_unit_shown() -> None:
+    table = ctl_commands.TelemetryTable(["t", "jitter_ns"])
+    assert table.header().split() == ["t", "[s]", "jitter_us", "[µs]"]
+    assert table.row({"t": 1.5, "jitter_ns": 2500}).split() == ["1.500", "2.500"]
+
+
 def test_status_json_is_the_raw_result(
     server: FakeServer, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -153,6 +153,7 @@ def faulted(h: Harness, kind: str) -> dict[str, Any]:
     if kind == "bus":  # nothing gets through: the drives' heartbeat consumers (0.5 s)
         k = h.until(lambda: h.torques_nm() == [0.0, 0.0], 600)
         print(f"bus-off: the drives took the torque off themselves after {k} cycles")
+        detail = {**detail, "drives_off_after_cycles": k}
     elif detail["reaction"] == "off":
         h.cycles(2)  # the next RPDOs carry zero, applied at the next SYNC
         assert h.torques_nm() == [0.0, 0.0]
@@ -176,9 +177,9 @@ def test_dropped_tpdos_take_the_torque_off_after_three_cycles(harness: Harness) 
     drive.faults.drop_tpdos = 10**9  # the drive keeps answering nothing
     k = h.until(lambda: h.status()["state"] == "faulted", 10)
     detected(k, h)
-    assert k <= 4  # three missed cycles, then the fault (plus one to see it)
+    assert k == 3  # the README's table: three missed cycles, the fault in the third
     detail = faulted(h, "feedback_missing")
-    assert "3 cycles in a row" in detail["cause"]
+    assert detail["cause"] == "feedback missing in 3 cycles in a row"
     h.recording("feedback missing")
     h.cycles(3)
     assert h.torques_nm() == [0.0, 0.0]
@@ -196,12 +197,11 @@ def test_both_encoders_frozen_are_stale_feedback(harness: Harness) -> None:
         drive.faults.freeze_encoder = True
     k = h.until(lambda: h.status()["state"] == "faulted", 100)
     detected(k, h)
-    # the following error trips first (a quick stop), the frozen counts then escalate
-    first = h.status()["fault_detail"]
-    assert first["kind"] in ("encoder_frozen", "following_error"), first
-    h.until(lambda: h.status()["fault_detail"]["reaction"] == "off", 60)
+    # the README's table: the frozen counts trip first, at their threshold, torque off
+    assert k == Config().supervisor.frozen_cycles == 20
     detail = h.status()["fault_detail"]
-    assert detail["kind"] in ("encoder_frozen", "following_error"), detail
+    assert detail["kind"] == "encoder_frozen" and detail["reaction"] == "off", detail
+    assert detail["cause"].startswith("encoder a unchanged for 20 cycles while the reference")
     h.cycles(2)
     assert h.torques_nm() == [0.0, 0.0]
     # dead feedback: the controller pushes until the frozen counts trip (20 cycles at
@@ -217,12 +217,16 @@ def test_a_frozen_encoder_is_stale_feedback(harness: Harness) -> None:
     h = harness
     moving(h)
     h.sim.drives[1].faults.freeze_encoder = True
-    # the other motor moves on: the disagreement or the frozen count trips first
+    # the other motor moves on, but the frozen count trips before the disagreement
     k = h.until(lambda: h.status()["state"] == "faulted", 150)
     detected(k, h)
+    assert k == Config().supervisor.frozen_cycles == 20  # the README's table
     detail = h.status()["fault_detail"]
-    assert detail["kind"] in ("encoder_frozen", "encoder_disagreement"), detail
-    assert detail["reaction"] == "off"
+    assert detail["kind"] == "encoder_frozen" and detail["reaction"] == "off", detail
+    assert detail["cause"] == (
+        "encoder b unchanged for 20 cycles while the reference moves at 0.02049 m/s"
+        " (stale feedback)"
+    )
     h.recording("encoder")
     h.cycles(3)
     assert h.torques_nm() == [0.0, 0.0]
@@ -235,9 +239,10 @@ def test_an_encoder_jump_is_garbage_feedback(harness: Harness) -> None:
     h.sim.drives[0].jump_encoder(4096)  # half a motor turn lost at once
     k = h.until(lambda: h.status()["state"] == "faulted", 3)
     detected(k, h)
-    assert k <= 2
+    assert k == 1  # the README's table
     detail = faulted(h, "encoder_jump")
-    assert "4096" in detail["cause"] and detail["reaction"] == "off"
+    assert detail["cause"].startswith("an encoder jumped by (4096, 0) counts in 1 cycle(s)")
+    assert detail["reaction"] == "off"
     h.recording("jumped")
     h.cycles(3)
     assert h.torques_nm() == [0.0, 0.0]
@@ -251,9 +256,9 @@ def test_a_drive_fault_with_emcy_takes_the_torque_off(harness: Harness) -> None:
     h.sim.drives[1].raise_fault(0x2310)  # overcurrent
     k = h.until(lambda: h.status()["state"] == "faulted", 3)
     detected(k, h)
-    assert k <= 2
+    assert k == 1  # the README's table
     detail = faulted(h, "emcy")
-    assert "EMCY 0x2310" in detail["cause"] and "node 2" in detail["cause"]
+    assert detail["cause"] == "node 2: EMCY 0x2310 (error register 0x03)"
     h.recording("EMCY 0x2310")
     h.cycles(3)
     assert h.torques_nm() == [0.0, 0.0]
@@ -268,12 +273,17 @@ def test_following_error_beyond_the_limit_is_a_planned_quick_stop(harness: Harne
     h.sim.cart.params = replace(free, coulomb_n=5e3, static_n=5e3)
     k = h.until(lambda: h.status()["state"] == "faulted", 200)
     detected(k, h)
+    assert k == 70  # the README's table
     detail = faulted(h, "following_error")  # a quick stop first ...
     assert detail["reaction"] == "stop"
+    assert detail["cause"] == "following error 1.308 mm beyond 1.300 mm at 21.32 mm/s"
     # ... which the jammed cart cannot follow either: twice the limit → torque off
     final = h.status()["fault_detail"]
-    assert final["reaction"] == "off" and final["cause"].startswith("during the quick stop")
+    assert final["reaction"] == "off" and final["cause"].startswith(
+        "during the quick stop: following error"
+    )
     print(f"jam: escalated to torque off {final['cycle'] - detail['cycle']} cycles later")
+    assert final["cycle"] - detail["cycle"] == 62  # the README's table
     h.recording("during the quick stop")
     first = [r for r in h.call("faults")["recordings"] if r["cause"] == detail["cause"]]
     assert len(first) == 1  # the first fault's recording is kept, cut at the escalation
@@ -289,8 +299,8 @@ def test_a_non_finite_value_in_the_core_takes_the_torque_off(harness: Harness) -
     h.daemon.loop.offset_m = math.nan  # as a corrupted state would
     k = h.until(lambda: h.status()["state"] == "faulted", 2)
     detected(k, h)
-    assert k <= 1
-    faulted(h, "non_finite")
+    assert k == 1  # the README's table
+    assert faulted(h, "non_finite")["cause"].startswith("a non-finite value in the core: ")
     h.recording("non-finite")
     h.cycles(3)
     assert h.torques_nm() == [0.0, 0.0]
@@ -305,9 +315,9 @@ def test_a_lost_drive_heartbeat_is_seen_and_ends_in_torque_off(harness: Harness)
     # producer every 100 ms, lost after 2.5 periods: 250 ms (+ the last beat's phase)
     k = h.until(lambda: h.status()["state"] == "faulted", 400)
     detected(k, h)
-    assert k <= 351
+    assert k == 245  # the README's table: 250 ms after the last beat, 5 ms after the mute
     detail = faulted(h, "heartbeat")
-    assert "node 1: heartbeat lost" in detail["cause"]
+    assert detail["cause"] == "node 1: heartbeat lost (none for 251 ms)"
     h.recording("heartbeat lost")
     h.cycles(3)
     assert h.torques_nm() == [0.0, 0.0]
@@ -323,9 +333,10 @@ def test_bus_off_takes_the_torque_off_and_reset_sets_the_drives_up_again(
     h.sim.bus_off()
     k = h.until(lambda: h.status()["state"] == "faulted", 3)
     detected(k, h)
-    assert k <= 1
+    assert k == 1  # the README's table
     detail = faulted(h, "bus")
-    assert "bus-off" in detail["cause"]
+    assert detail["cause"] == "CAN bus-off (error frame from the controller)"
+    assert detail["drives_off_after_cycles"] == 494  # the README's table
     h.recording("bus-off")
     h.cycles(1000)  # dead bus: the drives' heartbeat consumers apply 0x6007 by themselves
     assert all(d.torque_nm == 0.0 for d in h.sim.drives)
@@ -339,9 +350,9 @@ def test_a_drive_reboot_mid_run_is_a_fault_and_reset_sets_it_up_again(harness: H
     h.sim.drives[1].reboot()
     k = h.until(lambda: h.status()["state"] == "faulted", 3)
     detected(k, h)
-    assert k <= 1
+    assert k == 1  # the README's table
     detail = faulted(h, "reboot")
-    assert "node 2: rebooted" in detail["cause"]
+    assert detail["cause"] == "node 2: rebooted (boot-up frame)"
     h.recording("rebooted")
     h.cycles(3)
     assert h.torques_nm() == [0.0, 0.0]
@@ -370,8 +381,9 @@ def test_tpdos_delayed_past_the_deadline_are_late_never_fresh(harness: Harness) 
     h.sim.drives[0].faults.delay_tpdo_syncs = 1  # every answer comes a cycle late
     k = h.until(lambda: h.status()["state"] == "faulted", 10)
     detected(k, h)
-    assert k <= 4
+    assert k == 3  # the README's table
     detail = faulted(h, "feedback_missing")
+    assert detail["cause"] == "feedback missing in 3 cycles in a row"
     assert h.status()["bus_anomalies"].get("late_tpdo", 0) >= 2
     h.recording("feedback missing")
     h.cycles(3)
@@ -389,7 +401,8 @@ def test_a_fault_during_the_quick_stop_takes_the_torque_off(harness: Harness) ->
     h.until(lambda: h.status()["state"] == "faulted", 200)
     assert h.status()["motion"] == "quickstop"
     h.sim.drives[0].jump_encoder(100_000)  # garbage while stopping
-    h.until(lambda: h.status()["fault_detail"]["reaction"] == "off", 3)
+    k = h.until(lambda: h.status()["fault_detail"]["reaction"] == "off", 3)
+    assert k == 1  # the README's table
     detail = h.status()["fault_detail"]
     assert detail["kind"] == "encoder_jump" and detail["cause"].startswith("during the quick")
     h.cycles(2)

@@ -1,4 +1,4 @@
-"""Reference functions (SPEC §3): closed-form derivatives and primitives, checked numerically.
+"""Reference functions (docs/model.md §3): closed-form derivatives and primitives, checked.
 
 Derivatives are held against 5-point central differences, primitives against
 scipy.integrate.quad, tables against their points and for continuity at the knots.

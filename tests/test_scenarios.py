@@ -14,9 +14,10 @@ import pytest
 
 from dmcd.config import apply_overrides, load_yaml
 from dmcd.errors import ConfigError
-from dmcd.runtime.scenarios import SCENARIOS
+from dmcd.runtime.scenarios import FIG3, SCENARIOS
 from dmcd.runtime.simulate import SimulationResult, simulate
 from dmcd.schema import Config
+from tests import readme
 
 UM = 1e-6
 
@@ -29,9 +30,15 @@ Run = tuple[int, str]
 """(plant substeps, 0 = the default; drives.bus)."""
 
 
-@cache
 def result(name: str, run: Run = (0, "virtual")) -> SimulationResult:
     substeps, bus = run
+    if "drives.bus=direct" in SCENARIOS[name].overrides:
+        bus = "direct"  # one run, however it is asked for
+    return _result(name, substeps, bus)
+
+
+@cache
+def _result(name: str, substeps: int, bus: str) -> SimulationResult:
     sets = [f"plant.substeps={substeps}"] if substeps else []
     if "drives.bus=direct" not in SCENARIOS[name].overrides:
         sets.append(f"drives.bus={bus}")
@@ -70,16 +77,119 @@ def test_without_the_split_the_cart_ends_at_least_10x_further_off(sub: Run) -> N
     assert bare["rms_error_standstill"] >= 10 * split["rms_error_standstill"]
 
 
-@pytest.mark.parametrize("x1", [0.0501, 0.055, 0.08, 0.15, 0.049, 0.0, -0.05])
-@pytest.mark.parametrize("substeps", [16, FINE])
-def test_split_accuracy_holds_for_other_moves_and_finer_physics(x1: float, substeps: int) -> None:
-    """Both directions, 0.1 mm to 0.1 m, and the plant at 4× the contact resolution
-    (direct backend: the CAN runs of the claims above cover the bus)."""
-    config = apply_overrides(Config(), [f"plant.substeps={substeps}", "drives.bus=direct"])
-    m = simulate(config, x1, 0.05).metrics
+SPLIT_ACCURACY = readme.table("| x1 [m] | 16 substeps (default) | 64 substeps |")
+"""The README's split-accuracy table: x1, then (final error / rms) at 16 and at 64 substeps."""
+
+
+@pytest.mark.parametrize(
+    ("row", "column"),
+    [(row, column) for row in range(len(SPLIT_ACCURACY)) for column in (1, 2)],
+    ids=[f"{r[0]}-{s}-substeps" for r in SPLIT_ACCURACY for s in (16, FINE)],
+)
+def test_split_accuracy_holds_for_other_moves_and_finer_physics(row: int, column: int) -> None:
+    """The README's split-accuracy table, over CAN: moves from 0.05 m in both directions,
+    0.1 mm to 0.1 m, at the default plant resolution and at 4× finer contacts; every final
+    error within ±2.0 µm as the README says, and every cell as printed."""
+    cells = SPLIT_ACCURACY[row]
+    x1, substeps = float(cells[0]), (16, FINE)[column - 1]
+    assert Config().plant.substeps == 16
+    if x1 == FIG3[1]:  # the Figure 3 move: the claims' own run
+        m = metrics("split", (0 if substeps == 16 else substeps, "virtual"))
+    else:
+        config = apply_overrides(Config(), [f"plant.substeps={substeps}", "drives.bus=virtual"])
+        m = simulate(config, x1, FIG3[0]).metrics
     assert m["settle_time"] is not None, m
-    assert abs(m["final_error"]) <= 3 * UM
+    assert abs(m["final_error"]) <= 2.0 * UM
     assert m["rms_error_standstill"] <= 2 * UM
+    final, rms = readme.numbers(cells[column])
+    assert readme.shown(m["final_error"] / UM, final), (m["final_error"] / UM, cells[column])
+    assert readme.shown(m["rms_error_standstill"] / UM, rms), cells[column]
+
+
+def test_split_accuracy_table_covers_both_directions_and_four_decades() -> None:
+    moves = [float(cells[0]) - FIG3[0] for cells in SPLIT_ACCURACY]
+    assert len(moves) == 11 and FIG3[1] - FIG3[0] in moves  # "10 other moves" and Figure 3
+    assert min(abs(d) for d in moves) == pytest.approx(1e-4)
+    assert max(abs(d) for d in moves) == pytest.approx(0.1)
+    assert sum(d < 0 for d in moves) == 4 and sum(d > 0 for d in moves) == 7
+
+
+RESULTS = readme.table("| scenario | settle | final error |")
+"""The README's results table, one row per named scenario."""
+
+
+def test_the_results_table_lists_every_scenario_once() -> None:
+    assert [cells[0].strip("`") for cells in RESULTS] == list(SCENARIOS)
+
+
+@pytest.mark.parametrize("cells", RESULTS, ids=[cells[0].strip("`") for cells in RESULTS])
+def test_the_results_table_is_what_the_scenarios_give_over_can(cells: list[str]) -> None:
+    """Every cell as printed (to its last digit), over CAN at the default 16 substeps, as
+    ``python bench/scenario_report.py`` prints it (linear-scale: on the direct backend)."""
+    name = cells[0].strip("`")
+    m = metrics(name)
+    band_um = SCENARIOS[name].config().simulation.settle_tolerance_m / UM
+    settle, *rest = cells[1:]
+    if band_um != 3.0:
+        assert settle.endswith(f"({band_um:g} µm)"), settle
+        settle = settle.rsplit("(", 1)[0].strip()
+    if settle == "never":
+        assert m["settle_time"] is None, m["settle_time"]
+    else:
+        assert m["settle_time"] is not None and settle.endswith(" s"), settle
+        assert readme.shown(m["settle_time"], readme.numbers(settle)[0]), (m, settle)
+    keys = [
+        ("final_error", UM), ("rms_error_standstill", UM), ("overshoot", UM),
+        ("rms_following_error", UM), ("rms_following_error_measured", UM), ("energy", 1.0),
+        ("peak_torque", 1.0),
+    ]  # fmt: skip
+    figures = [f for cell in rest for f in readme.numbers(cell)]
+    assert len(figures) == len(keys), rest
+    for (key, unit), figure in zip(keys, figures, strict=True):
+        assert readme.shown(m[key] / unit, figure), (name, key, m[key] / unit, figure)
+
+
+def test_the_results_prose_figures() -> None:
+    """The figures the README's results bullets derive from the table, and the ones at
+    64 substeps, each to the digits printed there."""
+    split, bare = metrics("split"), metrics("no-split")
+    assert round(bare["final_error"] / UM, 1) == -98.5  # "ends −98.5 µm off"
+    assert round(bare["final_error"] / split["final_error"]) == -310  # "310× further off"
+    assert round(bare["final_error_measured"] / UM, 1) == 2.5  # "the encoders read +2.5 µm"
+    fine = (FINE, "virtual")
+    assert round(metrics("split", fine)["final_error"] / UM, 2) == 0.48  # "At 64 substeps"
+    assert round(metrics("no-split", fine)["final_error"] / UM, 1) == -98.5
+    assert round(metrics("schedule")["final_error"] / UM, 1) == -8.5
+    assert round(metrics("schedule", fine)["final_error"] / UM, 1) == -2.3
+    plain, cond = metrics("windup-plain"), metrics("windup-conditioned")
+    assert round(plain["overshoot"], 2) == 0.23 and round(cond["overshoot"] * 1e3, 1) == 3.1
+    mild, mild_cond = metrics("windup-mild-plain"), metrics("windup-mild-conditioned")
+    assert round(mild["settle_time"] / mild_cond["settle_time"], 2) == 1.66  # "1.66× faster"
+    assert round(mild["overshoot"] / mild_cond["overshoot"], 2) == 1.85  # "1.85× less"
+    energy = split["energy"] / metrics("constant-preload")["energy"]
+    assert round(energy, 2) == 0.32  # "ratio 0.32"
+    # "asks 45 m/s² of a cart whose motors give 36.5": the split's lowered limit, 13 kg
+    config, plant = Config(), Config().plant
+    u_limit_nm = 2 * config.drives.torque_max_nm - config.split.eps_bw
+    mass_kg = plant.mass_kg + 2 * plant.reflected_mass_kg
+    assert round(u_limit_nm * plant.force_per_torque_n_per_nm / mass_kg, 1) == 36.5
+
+
+def test_the_switching_table_gives_each_scenario_its_overrides() -> None:
+    """Each row's command of the README's "Switching scenarios" runs that scenario."""
+    rows = readme.table("| scenario | what it changes | command |")
+    for cells in rows:
+        command = cells[2].strip("`").replace("… ", "dmcd simulate --move 0.1 ")
+        for name in (n.strip("` ") for n in cells[0].split(",")):
+            scenario = SCENARIOS[name]
+            if command.startswith("dmcd simulate --scenario "):
+                assert command.split()[3] in SCENARIOS
+                continue
+            words = command.split()
+            assert words[:4] == ["dmcd", "simulate", "--move", f"{scenario.x1_m:g}"], command
+            assert scenario.x0_m == 0.05  # --from's default
+            sets = [words[i + 1] for i, w in enumerate(words) if w == "--set"]
+            assert sorted(sets) == sorted(scenario.overrides), (name, command)
 
 
 @RESOLUTIONS
@@ -127,7 +237,7 @@ def test_split_needs_less_energy_than_a_constant_preload_at_equal_accuracy(sub: 
 def test_split_against_the_trajectory_keeps_the_motors_opposed_and_spends_as_much(
     sub: Run,
 ) -> None:
-    """SPEC §2: measured against the moving reference, the split is a permanent preload."""
+    """docs/model.md §2: measured against the moving reference, the split is a permanent preload."""
     against_traj = metrics("split-vs-trajectory", sub)
     constant = metrics("constant-preload", sub)
     assert against_traj["energy"] == pytest.approx(constant["energy"], rel=0.05)
@@ -158,8 +268,13 @@ def test_the_seed_schedule_ends_further_off_than_none(sub: Run) -> None:
     assert abs(scheduled["final_error"]) > 2 * abs(plain["final_error"])
 
 
-@RESOLUTIONS
+@pytest.mark.parametrize(
+    "sub", [(0, "direct"), (FINE, "direct")], ids=["direct", f"direct-{FINE}-substeps"]
+)
 def test_a_linear_scale_sees_the_cart_through_the_backlash_without_a_preload(sub: Run) -> None:
+    """Two ways, not four: the scenario runs on the direct backend (no drive object carries
+    a scale on the bus), as the README says."""
+    assert "drives.bus=direct" in SCENARIOS["linear-scale"].overrides
     m = metrics("linear-scale", sub)
     assert m["settle_time"] is not None
     assert abs(m["final_error"]) <= 1 * UM

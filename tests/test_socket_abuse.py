@@ -517,18 +517,30 @@ def test_a_burst_of_connections_is_accepted_at_once(harness: Callable[..., Harne
 
 
 def test_accept_errors_are_not_fatal(harness: Callable[..., Harness]) -> None:
+    """EMFILE on accept (out of descriptors): that service call goes on without it, accept
+    is tried once per call (no spinning in the cycle's time), and the connection waiting in
+    the backlog is accepted and served once accept works again."""
     h = harness()
+    sock = h.client()  # waiting in the listener's backlog
+    tries: list[int] = []
 
     class Failing:
         def accept(self) -> Any:
+            tries.append(1)
             raise OSError(errno.EMFILE, "Too many open files")
 
     listener = h.server.listener
     h.server.listener = Failing()  # type: ignore[assignment]
     try:
-        h.server._accept(time.monotonic_ns() + 10**9)
+        for _ in range(3):
+            h.server.service(time.monotonic_ns() + 10**8)  # raises nothing
     finally:
         h.server.listener = listener
+    assert len(tries) == 3 and h.server.clients == []
+    sock.sendall(req(7))
+    h.spin(lambda: h.server.requests == 1)
+    assert len(h.server.clients) == 1
+    assert Lines(sock).read() == {"jsonrpc": "2.0", "id": 7, "result": {"ok": 7}}
 
 
 def test_deferred_and_notifications_are_not_answered(harness: Callable[..., Harness]) -> None:

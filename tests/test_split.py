@@ -1,4 +1,4 @@
-"""The C^N torque split (SPEC §2): exact sum, per-motor limits, shape of f, validation."""
+"""The C^N torque split (docs/model.md §2): exact sum, per-motor limits, shape of f, validation."""
 
 from __future__ import annotations
 
@@ -219,7 +219,7 @@ def test_errors_outside_the_derivative_set_have_no_effect(
 
 
 def expected_f(form: str, e_tilde: float, eps_th: float, eps_bw: float) -> float:
-    """SPEC §2's preload, written out independently of the module."""
+    """docs/model.md §2's preload, written out independently of the module."""
     if e_tilde > eps_th:
         return 0.0
     if form == "cosine":

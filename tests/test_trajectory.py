@@ -103,7 +103,7 @@ def test_short_moves_gain_about_seven_percent() -> None:
     lim = Limits(1.0, 1.0, 1.0, 1.0)
     opt = plan(0.0, 1e-4, lim).duration
     seed = plan(0.0, 1e-4, lim, "seed").duration
-    # purely snap-limited: the nested profile is 2^(1/8)·... = 7.45 % slower (SPEC §3)
+    # purely snap-limited: the nested profile is 2^(1/8)·... = 7.45 % slower (docs/model.md §3)
     assert seed / opt == pytest.approx(1.0745, abs=5e-4)
 
 

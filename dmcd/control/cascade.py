@@ -1,4 +1,4 @@
-"""The cart's cascade controllers (SPEC §4): P-PI, P-PI-PI, and the gain schedule.
+"""The cart's cascade controllers (docs/model.md §4): P-PI, P-PI-PI, and the gain schedule.
 
 P-PI: position P → velocity command (+ the planner's velocity feed-forward) → velocity PI
 → force, plus the model feed-forward (mass · a_ref + friction). P-PI-PI: the velocity PI
@@ -33,7 +33,7 @@ Scheme = Literal["ppi", "ppipi", "ffpid"]
 
 @dataclass(frozen=True)
 class ScheduleConfig:
-    """Gain schedule near the target (SPEC §4); thresholds on the observer's estimates.
+    """Gain schedule near the target (docs/model.md §4); thresholds on the observer's estimates.
 
     Off by default: on the reference cart the seed's ×1/100 leaves the integrator too weak
     to pull a cart that arrives tens of µm off through static friction (README).

@@ -1,4 +1,4 @@
-"""Model feed-forward (mass, friction) and the seed's feed-forward PID scheme (SPEC §4).
+"""Model feed-forward (mass, friction) and the seed's feed-forward PID scheme (docs/model.md §4).
 
 The controllers compute in forces at the cart (N) where the model is natural and hand
 the total motor torque (N·m) on: torque = force · d/n for the two motors together.
@@ -57,7 +57,7 @@ class FeedForward:
 
 @dataclass(frozen=True)
 class FfPidConfig:
-    """Feed-forward PID (SPEC §4): one error e = k_pos·e_x + k_vel·e_v + k_acc·e_a into a PID.
+    """Feed-forward PID (docs/model.md §4): error e = k_pos·e_x + k_vel·e_v + k_acc·e_a into a PID.
 
     The error is in metres (k_vel in s, k_acc in s²); the PID turns it into a force at the
     cart (kp in N/m, ki in N/(m·s), kd in N·s/m).

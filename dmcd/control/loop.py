@@ -28,7 +28,7 @@ class Reference(Protocol):
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    """Which scheme runs, with its gains; all forces at the cart (SPEC §4)."""
+    """Which scheme runs, with its gains; all forces at the cart (docs/model.md §4)."""
 
     scheme: Literal["ppi", "ppipi", "ffpid"] = "ppi"
     antiwindup: AntiWindup = "conditioned"
@@ -37,7 +37,7 @@ class ControllerConfig:
     # commanded force / mass (what P-PI-PI needs: its loop closes through the estimate),
     # or none; auto = command for ppipi, reference otherwise
     observer_input: Literal["auto", "reference", "command", "none"] = "auto"
-    # where the position comes from: the mean of the two motor encoders (SPEC §6), or the
+    # where the position comes from: the mean of the two motor encoders (docs/model.md §6), or the
     # cart's linear scale when it has one (drives.linear_scale_resolution_m > 0)
     position_source: Literal["motors", "scale"] = "motors"
     cascade: CascadeConfig = field(default_factory=CascadeConfig)

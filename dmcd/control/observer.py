@@ -2,7 +2,7 @@
 
 The controller sees the mean of two motor encoders, ≈ 0.767 µm per level (1.534 µm per
 count); a one-level step is 0.77 mm/s in a backward difference and 0.77 m/s² in a second
-difference at 1 kHz, far too noisy for the acceleration PI of a P-PI-PI cascade (SPEC §4).
+difference at 1 kHz, far too noisy for the acceleration PI of a P-PI-PI cascade (docs/model.md §4).
 Three estimators, all predict–correct with a constant gain, chosen by ``kind``:
 
 ``abg``

@@ -1,4 +1,4 @@
-"""The C^N torque split (SPEC §2): one total torque u in, two motor torques out.
+"""The C^N torque split (docs/model.md §2): one total torque u in, two motor torques out.
 
 While the weighted error ``ẽ = max_i |e⁽ⁱ⁾|/w_i`` is above ``eps_th`` both motors get
 u/2 (in step: fast); below it they are pulled apart by a preload f(ẽ) that grows to
@@ -48,7 +48,7 @@ def _real(field: str, value: object) -> float:
 
 @dataclass(frozen=True)
 class SplitConfig:
-    """How the total torque is shared between motor a and motor b (SPEC §2).
+    """How the total torque is shared between motor a and motor b (docs/model.md §2).
 
     ``derivatives``: which errors enter ẽ (0 position m, 1 velocity m/s, 2 acceleration
     m/s²); ``weights[i]``: the scale w_i of derivative i (always three, indexed by order);
@@ -113,7 +113,7 @@ class SplitConfig:
 
 
 class CnSplit:
-    """The C^N filter of SPEC §2 for motors limited to ±``torque_max_nm`` each (N·m)."""
+    """The C^N filter of docs/model.md §2 for motors limited to ±``torque_max_nm`` each (N·m)."""
 
     __slots__ = (
         "_bw",

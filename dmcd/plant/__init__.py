@@ -1,4 +1,4 @@
-"""The simulated plant: the cart of SPEC §1 with two motors, backlash, friction, encoders."""
+"""The simulated plant: the cart of docs/model.md §1: two motors, backlash, friction, encoders."""
 
 from dmcd.plant.cart import MAX_MODE_ITERATIONS, Cart
 from dmcd.plant.params import SUBSTEPS_MAX, CartParams

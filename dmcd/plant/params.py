@@ -1,4 +1,4 @@
-"""Parameters of the simulated cart: the reference cart of SPEC §6 as defaults, validated."""
+"""Parameters of the simulated cart: the reference cart (docs/model.md §6), validated."""
 
 from __future__ import annotations
 

@@ -258,7 +258,7 @@ class SimulatedCart:
         restart``), and meanwhile ``bus.send`` may fail with ``can.CanOperationError``
         (the transmit queue fills: ENOBUFS). On the virtual bus sends simply vanish.
         The drives' own controllers may go bus-off too (EPOS EMCY 0x81FD, 0x8120 CAN
-        passive, CANOPEN.md "EMCY codes"); the sim does not model that.
+        passive, docs/canopen.md "EMCY codes"); the sim does not model that.
         """
         self.inject_error_frame("bus_off")
         self.network.bus_off = True

@@ -54,7 +54,7 @@ def error_register_bits(code: int) -> int:
 
 @dataclass(frozen=True)
 class SimDriveConfig:
-    """The simulated drive's own data; defaults: the reference cart of SPEC §6.
+    """The simulated drive's own data; defaults: the reference cart of docs/model.md §6.
 
     ``rated_torque_nm`` goes to 0x6076 (mN·m) and ``torque_constant_nm_per_a`` to
     0x6410:6 (µN·m/A) at every reset; 0x1018 gets the identity (serial = base + node id).
@@ -103,7 +103,7 @@ class Faults:
     """Fault injection (for the reliability tests); set the fields at any time.
 
     Each field says what the simulated drive does, what a real EPOS3 does in that case,
-    and what the master sees. "CANOPEN.md" is /work/shared/CANOPEN.md. None of them is
+    and what the master sees. "canopen.md" is docs/canopen.md. None of them is
     cleared by ``reboot()`` or an NMT reset: they are the test's, not the drive's.
 
     ``drop_tpdos`` (int, counts down): the next N TPDO frames due are not sent (counted in
@@ -114,12 +114,12 @@ class Faults:
     ``delay_tpdo_syncs`` (int): each TPDO goes out N SYNCs late, with the data latched at
     its own SYNC (stale); back to 0, the queued ones go out at the next SYNC, before the
     fresh one. A real drive's TPDO is late when it waits behind other frames in
-    arbitration (CANOPEN.md, "Bus budget") or the drive is overloaded (maxon EMCY 0xFF0B).
+    arbitration (docs/canopen.md, "Bus budget") or the drive is overloaded (maxon EMCY 0xFF0B).
     The master sees it after its receive deadline, i.e. in a later cycle.
 
     ``freeze_encoder`` (bool): position actual 0x6064 keeps its last latched value while
     the motor moves. A real EPOS notices a broken *differential* encoder line and raises
-    EMCY 0x7320 (position sensor, CANOPEN.md "EMCY codes"); a frozen count it does not
+    EMCY 0x7320 (position sensor, docs/canopen.md "EMCY codes"); a frozen count it does not
     notice, and neither does the sim: the master must (torque applied, no motion; the
     two motors of the cart disagree).
 
@@ -128,7 +128,7 @@ class Faults:
     the master sees a step in one motor's position, the two motors disagreeing.
 
     ``mute_heartbeat`` (bool): the drive's producer heartbeat (0x700 + node, 1 byte NMT
-    state, every 0x1017 ms, CANOPEN.md "CiA 301 essentials") is not sent; its schedule
+    state, every 0x1017 ms, docs/canopen.md "CiA 301 essentials") is not sent; its schedule
     runs on, so clearing the field resumes it on the beat. TPDOs, EMCY and SDO answers
     go on, and the boot-up frame of a reset is still sent (it is a separate message). A
     real drive stops its heartbeat when 0x1017 is 0 (the EDS default: after a reset

@@ -19,7 +19,7 @@ Where the drive's behaviour is a choice, it is this:
 - NMT pre-operational and stopped only stop the PDOs (CiA 301): the power stage keeps
   its last torque;
 - after a heartbeat timeout, fault reset is refused until NMT reset communication (an
-  EPOS does the same, CANOPEN.md "EMCY codes");
+  EPOS does the same, docs/canopen.md "EMCY codes");
 - NMT reset communication (0x82) puts the communication area 0x1000-0x1FFF back to its
   power-on values. CiA 301 makes those the *stored* values (0x1010 "store parameters")
   where there are any; this EDS has no 0x1010, so the sim has nothing stored and they
@@ -464,7 +464,7 @@ class SimulatedEpos3:
 
         At once: error register 0x1001 (bits of the code's group, bit 0 always), error
         code 0x603F, history 0x1003 (newest first), an EMCY frame on 0x080 + node (code
-        u16 LE, error register u8, 5 zero bytes, CANOPEN.md "CiA 301 essentials"), CiA
+        u16 LE, error register u8, 5 zero bytes, docs/canopen.md "CiA 301 essentials"), CiA
         402 FAULT and torque 0 (the fault reaction is instantaneous here). The master
         sees the EMCY, then the statusword in FAULT (mask 0x4F = 0x08) in the next TPDO.
         Fault reset (0x00 then 0x80) clears it and sends EMCY code 0 ("error reset").

@@ -3,7 +3,7 @@
 A symmetric optimum exists (a move and its time-reversed mirror are both feasible and the
 feasible set is convex), so only the first half is planned: from rest to the midpoint
 ``x = L/2`` with zero acceleration, velocity and jerk free there. Its snap is bang-bang
-with arcs on the jerk and acceleration bounds (SPEC §3):
+with arcs on the jerk and acceleration bounds (docs/model.md §3):
 
     +d r1 | 0 h1 (j = ĵ) | -d r1 | 0 ha (a = â) | -d r2 | 0 h2 (j = -ĵ) | +d r3
 

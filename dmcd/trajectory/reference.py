@@ -1,4 +1,4 @@
-"""Reference-function mode of the planner (SPEC §3): a position, velocity or acceleration
+"""Reference-function mode of the planner (docs/model.md §3): a position, velocity or acceleration
 reference given as a function of time, sampled into (x, v, a, j) in closed form.
 
 The function is the named signal; the other components are its exact derivatives and

@@ -1,4 +1,4 @@
-"""The seed's nested 15-segment profile (SPEC §3, steps 1–5).
+"""The seed's nested 15-segment profile (docs/model.md §3, steps 1–5).
 
 Snap ``+d 0 -d 0 -d 0 +d | 0 | -d 0 +d 0 +d 0 -d`` with durations
 ``t_d t_j t_d t_a t_d t_j t_d | t_v | ...``: the jerk returns to zero at peak velocity.

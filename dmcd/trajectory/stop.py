@@ -1,4 +1,4 @@
-"""A planned stop: from any moving reference state to rest, snap-limited (SPEC §3, "beyond").
+"""A planned stop: from any moving reference state to rest, snap-limited (docs/model.md §3).
 
 The velocity ``w = v`` of a stop is a chain of three integrators ``w''' = s`` that must
 reach ``(w, w', w'') = (0, 0, 0)``: a rest-to-rest move of the velocity, with initial
