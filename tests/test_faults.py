@@ -29,7 +29,7 @@ from dmcd.runtime.clock import LockstepClock
 from dmcd.runtime.recorder import read_recording
 from dmcd.schema import Config
 from dmcd.server import protocol
-from dmcd.server.daemon import Daemon
+from dmcd.server.daemon import POST_FAULT_S, Daemon
 from dmcd.server.protocol import Encoded, Request, RpcError
 from dmcd.sim import SimulatedCart
 
@@ -89,12 +89,16 @@ class Harness:
         while (rec := found()) is None:
             assert time.monotonic() < deadline, self.call("faults")
             self.cycles(10)
+            # the 0.3 ms of spare time per cycle is gone before the recorder's turn when the
+            # host is loaded (the cycle itself takes longer): give it 2 ms per poll too
+            self.daemon.recorder.step(time.monotonic_ns() + 2_000_000)
             time.sleep(0.002)
         header, columns, rows = read_recording(self.state_dir / rec["file"])
         assert columns[0] == "t" and header["trigger"] == "fault"
         fault_t = float(header["t"])  # the cycle the daemon reacted in
         assert rows[0][0] <= fault_t - 0.25  # what led to it ...
-        assert rows[-1][0] >= fault_t + 0.45  # ... and half a second of the reaction
+        after_s = rows[-1][0] - fault_t  # ... and the README's half second of the reaction
+        assert POST_FAULT_S == 0.5 and abs(after_s - POST_FAULT_S) <= 1.5e-3, after_s
         assert len(rows) == round((rows[-1][0] - rows[0][0]) / 1e-3) + 1  # every cycle
         return rec
 
