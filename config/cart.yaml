@@ -2,7 +2,7 @@
 # Bring the interface up first (the system does, not dmcd):
 #   ip link set can0 up type can bitrate 1000000
 # Every key not given here takes the built-in default (config/sim.yaml spells them out).
-# The motor data and mechanics below are the reference cart of SPEC §6: set yours.
+# The motor data and mechanics below are the reference cart of docs/model.md §6: set yours.
 
 drives:
   bus: socketcan
@@ -13,7 +13,7 @@ drives:
   polarity: [normal, normal]   # 0x607E per motor; reversed for a mirror-mounted motor
   #
   # YOUR MOTORS' DATA -- fill these in from the motor's and the drive's data sheets. The
-  # values below are the simulated reference cart's (SPEC), placeholders, not facts about
+  # values below are the simulated reference cart's (docs/model.md §6), placeholders, not facts about
   # your hardware. dmcd checks torque_max_nm <= current_limit_a x torque_constant_nm_per_a.
   rated_torque_nm: 0.25        # motor data sheet: nominal (max. continuous) torque -> 0x6076
   torque_constant_nm_per_a: 0.025   # motor data sheet: torque constant (current mode: mA -> N.m)

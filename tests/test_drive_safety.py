@@ -47,7 +47,7 @@ def cart() -> Config:
 
 
 def test_full_torque_acceleration_is_the_spec_cart_s() -> None:
-    """SPEC §6: 2 × 0.5 N·m × 5 / 0.01 m = 500 N on 8 kg + 2 × 1e-5 × 500² = 13 kg."""
+    """docs/model.md §6: 2 × 0.5 N·m × 5 / 0.01 m = 500 N on 8 kg + 2 × 1e-5 × 500² = 13 kg."""
     assert full_torque_acceleration_m_s2(Config()) == pytest.approx(500.0 / 13.0, rel=1e-12)
     # the README's 36.5 m/s² is with the split's preload (eps_bw 0.05 N·m) pulling against
     preload = Config().split.eps_bw * 5.0 / 0.01
@@ -74,7 +74,7 @@ def test_bus_budget_of_the_faster_heartbeat() -> None:
     """429 µs today (the README's measured figure, from a --canlog); every 2 ms a 1-byte
     heartbeat of 55 bits adds 27.5 µs: 456 µs of the 1000 µs cycle."""
     assert frame_bits(0) == (47, 47 + 8) and frame_bits(1) == (55, 65)
-    assert frame_bits(8) == (111, 135)  # CANOPEN.md's 8-byte frame
+    assert frame_bits(8) == (111, 135)  # docs/canopen.md's 8-byte frame
     today = bus_time(Config())
     assert round(today.per_cycle_us) == 429 and round(today.worst_case_us) == 517
     ours = bus_time(cart())

@@ -29,7 +29,7 @@ from dmcd.runtime.clock import LockstepClock
 from dmcd.runtime.recorder import read_recording
 from dmcd.schema import Config
 from dmcd.server import protocol
-from dmcd.server.daemon import Daemon
+from dmcd.server.daemon import POST_FAULT_S, Daemon
 from dmcd.server.protocol import Encoded, Request, RpcError
 from dmcd.sim import SimulatedCart
 
@@ -89,12 +89,16 @@ class Harness:
         while (rec := found()) is None:
             assert time.monotonic() < deadline, self.call("faults")
             self.cycles(10)
+            # the 0.3 ms of spare time per cycle is gone before the recorder's turn when the
+            # host is loaded (the cycle itself takes longer): give it 2 ms per poll too
+            self.daemon.recorder.step(time.monotonic_ns() + 2_000_000)
             time.sleep(0.002)
         header, columns, rows = read_recording(self.state_dir / rec["file"])
         assert columns[0] == "t" and header["trigger"] == "fault"
         fault_t = float(header["t"])  # the cycle the daemon reacted in
         assert rows[0][0] <= fault_t - 0.25  # what led to it ...
-        assert rows[-1][0] >= fault_t + 0.45  # ... and half a second of the reaction
+        after_s = rows[-1][0] - fault_t  # ... and the README's half second of the reaction
+        assert POST_FAULT_S == 0.5 and abs(after_s - POST_FAULT_S) <= 1.5e-3, after_s
         assert len(rows) == round((rows[-1][0] - rows[0][0]) / 1e-3) + 1  # every cycle
         return rec
 
@@ -154,6 +158,7 @@ def faulted(h: Harness, kind: str) -> dict[str, Any]:
         limit = Config().drives.heartbeat_timeout_ms + 100  # ms = cycles at 1 kHz
         k = h.until(lambda: h.torques_nm() == [0.0, 0.0], limit)
         print(f"bus-off: the drives took the torque off themselves after {k} cycles")
+        detail = {**detail, "drives_off_after_cycles": k}
     elif detail["reaction"] == "off":
         h.cycles(2)  # the next RPDOs carry zero, applied at the next SYNC
         assert h.torques_nm() == [0.0, 0.0]
@@ -177,9 +182,9 @@ def test_dropped_tpdos_take_the_torque_off_after_three_cycles(harness: Harness) 
     drive.faults.drop_tpdos = 10**9  # the drive keeps answering nothing
     k = h.until(lambda: h.status()["state"] == "faulted", 10)
     detected(k, h)
-    assert k <= 4  # three missed cycles, then the fault (plus one to see it)
+    assert k == 3  # the README's table: three missed cycles, the fault in the third
     detail = faulted(h, "feedback_missing")
-    assert "3 cycles in a row" in detail["cause"]
+    assert detail["cause"] == "feedback missing in 3 cycles in a row"
     h.recording("feedback missing")
     h.cycles(3)
     assert h.torques_nm() == [0.0, 0.0]
@@ -197,12 +202,11 @@ def test_both_encoders_frozen_are_stale_feedback(harness: Harness) -> None:
         drive.faults.freeze_encoder = True
     k = h.until(lambda: h.status()["state"] == "faulted", 100)
     detected(k, h)
-    # the following error trips first (a quick stop), the frozen counts then escalate
-    first = h.status()["fault_detail"]
-    assert first["kind"] in ("encoder_frozen", "following_error"), first
-    h.until(lambda: h.status()["fault_detail"]["reaction"] == "off", 60)
+    # the README's table: the frozen counts trip first, at their threshold, torque off
+    assert k == Config().supervisor.frozen_cycles == 20
     detail = h.status()["fault_detail"]
-    assert detail["kind"] in ("encoder_frozen", "following_error"), detail
+    assert detail["kind"] == "encoder_frozen" and detail["reaction"] == "off", detail
+    assert detail["cause"].startswith("encoder a unchanged for 20 cycles while the reference")
     h.cycles(2)
     assert h.torques_nm() == [0.0, 0.0]
     # dead feedback: the controller pushes until the frozen counts trip (20 cycles at
@@ -218,12 +222,16 @@ def test_a_frozen_encoder_is_stale_feedback(harness: Harness) -> None:
     h = harness
     moving(h)
     h.sim.drives[1].faults.freeze_encoder = True
-    # the other motor moves on: the disagreement or the frozen count trips first
+    # the other motor moves on, but the frozen count trips before the disagreement
     k = h.until(lambda: h.status()["state"] == "faulted", 150)
     detected(k, h)
+    assert k == Config().supervisor.frozen_cycles == 20  # the README's table
     detail = h.status()["fault_detail"]
-    assert detail["kind"] in ("encoder_frozen", "encoder_disagreement"), detail
-    assert detail["reaction"] == "off"
+    assert detail["kind"] == "encoder_frozen" and detail["reaction"] == "off", detail
+    assert detail["cause"] == (
+        "encoder b unchanged for 20 cycles while the reference moves at 0.02049 m/s"
+        " (stale feedback)"
+    )
     h.recording("encoder")
     h.cycles(3)
     assert h.torques_nm() == [0.0, 0.0]
@@ -236,9 +244,10 @@ def test_an_encoder_jump_is_garbage_feedback(harness: Harness) -> None:
     h.sim.drives[0].jump_encoder(4096)  # half a motor turn lost at once
     k = h.until(lambda: h.status()["state"] == "faulted", 3)
     detected(k, h)
-    assert k <= 2
+    assert k == 1  # the README's table
     detail = faulted(h, "encoder_jump")
-    assert "4096" in detail["cause"] and detail["reaction"] == "off"
+    assert detail["cause"].startswith("an encoder jumped by (4096, 0) counts in 1 cycle(s)")
+    assert detail["reaction"] == "off"
     h.recording("jumped")
     h.cycles(3)
     assert h.torques_nm() == [0.0, 0.0]
@@ -252,9 +261,9 @@ def test_a_drive_fault_with_emcy_takes_the_torque_off(harness: Harness) -> None:
     h.sim.drives[1].raise_fault(0x2310)  # overcurrent
     k = h.until(lambda: h.status()["state"] == "faulted", 3)
     detected(k, h)
-    assert k <= 2
+    assert k == 1  # the README's table
     detail = faulted(h, "emcy")
-    assert "EMCY 0x2310" in detail["cause"] and "node 2" in detail["cause"]
+    assert detail["cause"] == "node 2: EMCY 0x2310 (error register 0x03)"
     h.recording("EMCY 0x2310")
     h.cycles(3)
     assert h.torques_nm() == [0.0, 0.0]
@@ -269,12 +278,17 @@ def test_following_error_beyond_the_limit_is_a_planned_quick_stop(harness: Harne
     h.sim.cart.params = replace(free, coulomb_n=5e3, static_n=5e3)
     k = h.until(lambda: h.status()["state"] == "faulted", 200)
     detected(k, h)
+    assert k == 70  # the README's table
     detail = faulted(h, "following_error")  # a quick stop first ...
     assert detail["reaction"] == "stop"
+    assert detail["cause"] == "following error 1.308 mm beyond 1.300 mm at 21.32 mm/s"
     # ... which the jammed cart cannot follow either: twice the limit → torque off
     final = h.status()["fault_detail"]
-    assert final["reaction"] == "off" and final["cause"].startswith("during the quick stop")
+    assert final["reaction"] == "off" and final["cause"].startswith(
+        "during the quick stop: following error"
+    )
     print(f"jam: escalated to torque off {final['cycle'] - detail['cycle']} cycles later")
+    assert final["cycle"] - detail["cycle"] == 62  # the README's table
     h.recording("during the quick stop")
     first = [r for r in h.call("faults")["recordings"] if r["cause"] == detail["cause"]]
     assert len(first) == 1  # the first fault's recording is kept, cut at the escalation
@@ -290,8 +304,8 @@ def test_a_non_finite_value_in_the_core_takes_the_torque_off(harness: Harness) -
     h.daemon.loop.offset_m = math.nan  # as a corrupted state would
     k = h.until(lambda: h.status()["state"] == "faulted", 2)
     detected(k, h)
-    assert k <= 1
-    faulted(h, "non_finite")
+    assert k == 1  # the README's table
+    assert faulted(h, "non_finite")["cause"].startswith("a non-finite value in the core: ")
     h.recording("non-finite")
     h.cycles(3)
     assert h.torques_nm() == [0.0, 0.0]
@@ -306,9 +320,9 @@ def test_a_lost_drive_heartbeat_is_seen_and_ends_in_torque_off(harness: Harness)
     # producer every 100 ms, lost after 2.5 periods: 250 ms (+ the last beat's phase)
     k = h.until(lambda: h.status()["state"] == "faulted", 400)
     detected(k, h)
-    assert k <= 351
+    assert k == 245  # the README's table: 250 ms after the last beat, 5 ms after the mute
     detail = faulted(h, "heartbeat")
-    assert "node 1: heartbeat lost" in detail["cause"]
+    assert detail["cause"] == "node 1: heartbeat lost (none for 251 ms)"
     h.recording("heartbeat lost")
     h.cycles(3)
     assert h.torques_nm() == [0.0, 0.0]
@@ -324,9 +338,10 @@ def test_bus_off_takes_the_torque_off_and_reset_sets_the_drives_up_again(
     h.sim.bus_off()
     k = h.until(lambda: h.status()["state"] == "faulted", 3)
     detected(k, h)
-    assert k <= 1
+    assert k == 1  # the README's table
     detail = faulted(h, "bus")
-    assert "bus-off" in detail["cause"]
+    assert detail["cause"] == "CAN bus-off (error frame from the controller)"
+    assert detail["drives_off_after_cycles"] == 494  # the README's table
     h.recording("bus-off")
     h.cycles(1000)  # dead bus: the drives' heartbeat consumers apply 0x6007 by themselves
     assert all(d.torque_nm == 0.0 for d in h.sim.drives)
@@ -340,9 +355,9 @@ def test_a_drive_reboot_mid_run_is_a_fault_and_reset_sets_it_up_again(harness: H
     h.sim.drives[1].reboot()
     k = h.until(lambda: h.status()["state"] == "faulted", 3)
     detected(k, h)
-    assert k <= 1
+    assert k == 1  # the README's table
     detail = faulted(h, "reboot")
-    assert "node 2: rebooted" in detail["cause"]
+    assert detail["cause"] == "node 2: rebooted (boot-up frame)"
     h.recording("rebooted")
     h.cycles(3)
     assert h.torques_nm() == [0.0, 0.0]
@@ -371,8 +386,9 @@ def test_tpdos_delayed_past_the_deadline_are_late_never_fresh(harness: Harness) 
     h.sim.drives[0].faults.delay_tpdo_syncs = 1  # every answer comes a cycle late
     k = h.until(lambda: h.status()["state"] == "faulted", 10)
     detected(k, h)
-    assert k <= 4
+    assert k == 3  # the README's table
     detail = faulted(h, "feedback_missing")
+    assert detail["cause"] == "feedback missing in 3 cycles in a row"
     assert h.status()["bus_anomalies"].get("late_tpdo", 0) >= 2
     h.recording("feedback missing")
     h.cycles(3)
@@ -390,7 +406,8 @@ def test_a_fault_during_the_quick_stop_takes_the_torque_off(harness: Harness) ->
     h.until(lambda: h.status()["state"] == "faulted", 200)
     assert h.status()["motion"] == "quickstop"
     h.sim.drives[0].jump_encoder(100_000)  # garbage while stopping
-    h.until(lambda: h.status()["fault_detail"]["reaction"] == "off", 3)
+    k = h.until(lambda: h.status()["fault_detail"]["reaction"] == "off", 3)
+    assert k == 1  # the README's table
     detail = h.status()["fault_detail"]
     assert detail["kind"] == "encoder_jump" and detail["cause"].startswith("during the quick")
     h.cycles(2)
