@@ -107,17 +107,25 @@ def test_the_simulated_cart_covers_no_more_than_the_figure_while_the_drives_wait
     try:
         bus, sim = backend.bus, backend.sim
         assert bus is not None and sim is not None
+        period = config.period_s
+        k = 0  # the simulated drives' time is the master's cycle time, k·T
+
+        def cycle() -> None:
+            nonlocal k
+            bus.sync(k * period)
+            k += 1
+
         while bus.cycle % bus.heartbeat_every != 0:  # the next cycle carries a heartbeat
-            bus.sync(0.0)
+            cycle()
             bus.command(0.0, 0.0)
         x0 = sim.cart.x_m
-        bus.sync(0.0)  # its heartbeat: the last one
+        cycle()  # its heartbeat: the last one
         bus.heartbeat_every = 10**9
         tau = d.torque_max_nm
         bus.command(tau, tau)
         waited = 0
         while True:
-            bus.sync(0.0)  # the simulated drives' time: one period per SYNC
+            cycle()  # the simulated drives' time: one period per SYNC
             waited += 1
             if any(drv.torque_nm == 0.0 for drv in sim.drives):
                 break

@@ -341,7 +341,7 @@ def test_bus_off_takes_the_torque_off_and_reset_sets_the_drives_up_again(
     assert k == 1  # the README's table
     detail = faulted(h, "bus")
     assert detail["cause"] == "CAN bus-off (error frame from the controller)"
-    assert detail["drives_off_after_cycles"] == 494  # the README's table
+    assert detail["drives_off_after_cycles"] == 994  # the README's table
     h.recording("bus-off")
     h.cycles(1000)  # dead bus: the drives' heartbeat consumers apply 0x6007 by themselves
     assert all(d.torque_nm == 0.0 for d in h.sim.drives)

@@ -50,7 +50,8 @@ class DeadMaster:
 
 def full_torque_acceleration_m_s2(config: Config) -> float:
     """Both motors at ``drives.torque_max_nm`` on the plant's mass plus both rotors'
-    reflected inertia, J·(n/d)² each (docs/model.md §6: 8 kg + 2 × 2.5 kg = 13 kg, 500 N: 38.5 m/s²).
+    reflected inertia, J·(n/d)² each (docs/model.md §6: 8 kg + 2 × 2.5 kg = 13 kg, 500 N:
+    38.5 m/s²).
 
     Friction (it opposes motion) and the split's preload (the motors pulling against
     each other, 2·τmax − eps_bw of drive: 36.5 m/s² with eps_bw = 0.05 N·m) are left out:
