@@ -308,8 +308,9 @@ def test_config_cart_yaml_is_the_real_cart_on_socketcan() -> None:
     # drives. No Linux interface name is longer than 15 characters (IFNAMSIZ 16 with its
     # NUL): opening this one fails on any machine, with what to do, naming it
     nowhere = apply_overrides(cart, ["drives.channel=dmcd-no-such-interface"])
-    with pytest.raises(DriveSetupError,
-                       match=r"socketcan interface 'dmcd-no-such-interface'.*ip link set"):
+    with pytest.raises(
+        DriveSetupError, match=r"socketcan interface 'dmcd-no-such-interface'.*ip link set"
+    ):
         open_backend(nowhere, 0.0)
     with pytest.raises(ConfigError, match="dmcd simulate needs the simulated cart"):
         simulate(cart, 0.1, 0.05)
