@@ -1001,7 +1001,9 @@ def test_under_load_nothing_acknowledged_is_lost(healthy: Daemon) -> None:
     result = _bench_load().load(healthy.path, 3.0, 50, 100.0)
     after = healthy.status()["cycle"]
     assert result.failed_clients == 0
-    assert result.sent > 50 * 100  # at least a third of the polls were made
+    # that the load was real, not how fast the host served it (a loaded VM made 3893 of
+    # the 15000 polls one run, and a throughput bound is the benchmark's): ten per client
+    assert result.sent >= 50 * 10
     assert result.answered == result.sent and result.wrong == 0 and result.extra == 0
     assert result.nothing_lost
     healthy.notes.append(
