@@ -32,5 +32,8 @@ def run_daemon(args: argparse.Namespace) -> int:
     from dmcd.simulate_cli import load_config
 
     logs.configure()
-    config = load_config(args.config, args.overrides)
-    return Daemon(config, args.socket).run()
+    try:
+        config = load_config(args.config, args.overrides)
+        return Daemon(config, args.socket).run()
+    finally:  # the last lines (drives disabled) out, unless nobody reads stderr
+        logs.flush(2.0)

@@ -17,6 +17,8 @@ import gc
 import os
 import platform
 import resource
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from dmcd.errors import ConfigError
@@ -173,9 +175,9 @@ def freeze_gc() -> None:
     """Collect once, move every object made so far out of the collector's sight, disable it.
 
     Call it last in start-up, once the clock, the statistics, the bus and the server are
-    built: what start-up leaves young would otherwise make the first ``collect_young``
-    slow. From then on nothing collects inside the cycle; the daemon calls
-    ``collect_young`` between cycles, within its budget (a few µs when called often).
+    built: what start-up leaves young would otherwise make the first collection slow.
+    From then on nothing collects inside the cycle; the daemon's :class:`Collector` runs
+    every generation between cycles, each when the time left allows it.
     """
     gc.collect()
     gc.freeze()
@@ -185,10 +187,75 @@ def freeze_gc() -> None:
 def collect_young() -> None:
     """Collect the youngest generation only (short: objects made since the last one).
 
-    Cyclic garbage that survives it is reclaimed only by a full ``gc.collect()``, which
-    belongs to a quiet moment (drives disabled), not to the cycle.
+    Cyclic garbage that survives it moves to the older generations: :class:`Collector`
+    collects those too, in the time left between cycles.
     """
     gc.collect(0)
+
+
+GC_EVERY_S = (1.0, 10.0, 60.0)
+"""How often each generation (0, 1, 2) is collected by :class:`Collector`, at most."""
+GC_MARGIN_NS = 100_000
+"""A collection starts only with twice its estimated cost plus this much time left."""
+GC_FIRST_ESTIMATE_NS = 150_000
+"""A generation's cost until one collection of it has been measured."""
+
+
+class Collector:
+    """The collector's generations, run between cycles in the time left before the next
+    deadline (the GC is disabled after :func:`freeze_gc`: nothing collects otherwise).
+
+    A due generation runs only when twice its estimated cost (the last measured, raised at
+    once by a costlier run and lowered by a quarter of the difference by a cheaper one)
+    plus :data:`GC_MARGIN_NS` fits; otherwise it waits for a cycle with room (counted in
+    ``deferred``) while a younger due one that fits runs instead. Collecting a generation
+    collects the younger ones too. Generation 2 frees the cyclic garbage that survives the
+    younger collections (after ``gc.freeze`` it holds only what was made since)."""
+
+    def __init__(
+        self,
+        period_s: float,
+        every_s: tuple[float, float, float] = GC_EVERY_S,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        self.every = tuple(max(1, round(s / period_s)) for s in every_s)
+        self.due_k = list(self.every)  # the cycle from which each generation is due
+        self.cost_ns = [GC_FIRST_ESTIMATE_NS] * 3
+        self.last_ns = [0, 0, 0]
+        self.max_ns = [0, 0, 0]
+        self.collections = [0, 0, 0]
+        self.deferred = 0  # calls in which a due generation found too little time
+        self._clock_ns = clock_ns
+
+    def run(self, k: int, time_left_ns: int) -> int:
+        """At cycle ``k`` with ``time_left_ns`` before the next deadline: the oldest due
+        generation that fits is collected; returns it, or -1 when none ran."""
+        due_k = self.due_k
+        if k < due_k[0] and k < due_k[1] and k < due_k[2]:
+            return -1
+        for gen in (2, 1, 0):
+            if k < due_k[gen]:
+                continue
+            if time_left_ns < 2 * self.cost_ns[gen] + GC_MARGIN_NS:
+                self.deferred += 1
+                continue
+            clock = self._clock_ns
+            started = clock()
+            gc.collect(gen)
+            took = clock() - started
+            est = self.cost_ns[gen]
+            self.cost_ns[gen] = took if took > est else est - ((est - took) >> 2)
+            self.last_ns[gen] = took
+            self.max_ns[gen] = max(self.max_ns[gen], took)
+            self.collections[gen] += 1
+            for younger in range(gen + 1):
+                due_k[younger] = k + self.every[younger]
+            return gen
+        return -1
+
+    def as_dict(self) -> dict[str, object]:
+        return {"collections": list(self.collections), "last_us": [n / 1e3 for n in self.last_ns],
+                "max_us": [n / 1e3 for n in self.max_ns], "deferred": self.deferred}  # fmt: skip
 
 
 def thaw_gc() -> None:

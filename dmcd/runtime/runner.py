@@ -6,6 +6,8 @@ The same ``Runner.cycle`` serves the lockstep simulation (here) and the real-tim
 
 from __future__ import annotations
 
+import contextlib
+import math
 from collections.abc import Callable
 
 from dmcd.control.loop import ControlLoop
@@ -25,6 +27,11 @@ Truth = Callable[[], tuple[float, float, float, float]]
 """The simulated plant's true (x, v, gap_a, gap_b) at the cycle's SYNC."""
 
 NO_TRUTH = (float("nan"),) * 4
+
+
+def gap_row(t_s: float, width: int) -> tuple[float, ...]:
+    """A telemetry row for a cycle that failed: its time, then NaN (a visible gap)."""
+    return (t_s, *(math.nan for _ in range(width - 1)))
 
 
 class Runner:
@@ -79,6 +86,25 @@ class Runner:
             self.report = fault.at(self.k, self._t)
         if fault.reaction == OFF:
             self.torque_off = True
+
+    def fail(self, cause: str, in_cycle: bool) -> bool:
+        """An exception escaped the cycle (``in_cycle``: before it ended) or the work
+        between cycles: latch an ``internal`` fault with the torque off, and send zero
+        torques at once (the next SYNC applies them) as well as from every later cycle.
+        Never raises; False when the zero torques could not be sent either (the drives
+        then take the torque off themselves when the master's heartbeat stops)."""
+        self.trip(Fault("internal", cause, OFF))
+        self.last_torques = (0.0, 0.0)
+        sent = True
+        try:
+            self.drives.command(0.0, 0.0)
+        except Exception:  # the bus itself is what failed: nothing more to do here
+            sent = False
+        if in_cycle:  # the cycle did not reach its end: it still counts, with a gap row
+            with contextlib.suppress(Exception):
+                self.telemetry.append(gap_row(self._t, len(self.telemetry.columns)))
+            self.k += 1
+        return sent
 
     def cycle(self, t_s: float) -> None:
         """One control cycle at ``t_s``.

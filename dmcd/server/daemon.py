@@ -14,6 +14,7 @@ state the reference was in); ``status`` reports it, with why the last motion was
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import signal
@@ -24,6 +25,7 @@ from typing import Any
 import can
 import structlog
 
+from dmcd import logs
 from dmcd.drives import cia402
 from dmcd.errors import PlanningError
 from dmcd.runtime import rt
@@ -102,6 +104,7 @@ class Daemon:
         self.homed = config.daemon.homed_at_start  # the coordinate is known (set_position)
         self.status_k = -1
         self.server_errors = 0
+        self.internal_errors = 0  # exceptions caught from the cycle and the work after it
         self.telemetry_clock_ns = time.monotonic_ns  # its budget's clock (tests: a fake)
         self.telemetry_from = 0  # the subscriber served first in the next cycle
         self.telemetry_deferred = 0  # notifications the budget put off by a cycle (or more)
@@ -125,6 +128,8 @@ class Daemon:
         try:
             return self._serve()
         finally:
+            with contextlib.suppress(Exception):  # the run's last anomaly report
+                self.backend.report()
             self.backend.close()
             log.info("drives disabled, NMT stopped")
             recorder = getattr(self, "recorder", None)
@@ -181,6 +186,7 @@ class Daemon:
         self.handled: Fault | None = None  # the fault report the daemon has reacted to
         self.server = SocketServer(self.socket_path, self.dispatch)
         self.clock = clock
+        self.collector = rt.Collector(self.period)
 
     def _on_signal(self, signum: int, frame: Any) -> None:
         self.stop_requested = True
@@ -197,8 +203,13 @@ class Daemon:
         while True:
             timing = clock.wait_next()
             t = self.step(timing, clock.next_deadline_ns() - SERVICE_MARGIN_NS)
-            if timing.k % 1000 == 0 and clock.next_deadline_ns() - time.monotonic_ns() > 400_000:
-                rt.collect_young()  # the GC is off in the cycle: young garbage goes here
+            # the GC is off in the cycle: every generation is collected here, when it fits
+            self.collector.run(timing.k, clock.next_deadline_ns() - time.monotonic_ns())
+            if timing.k % 1000 == 0:  # the README's promise: anomalies logged between cycles
+                try:
+                    self.backend.report()
+                except Exception as exc:
+                    self._internal(exc, "reporting the bus anomalies", False)
             if watchdog and t >= next_watchdog:
                 # healthy = the cycle keeps its period; a drive fault is reported, not fatal
                 cycles, skipped = stats.cycles - pinged[0], stats.skipped - pinged[1]
@@ -214,7 +225,10 @@ class Daemon:
                     self.exit_stop_planned = True
                     log.info("stopping before exit", motion=self.motion)
                     notify.stopping("stopping: a planned stop, then disabling the drives")
-                    self._stop("SIGTERM")
+                    try:
+                        self._stop("SIGTERM")
+                    except Exception as exc:  # no planned stop: the torque off, then exit
+                        self._internal(exc, "planning the exit stop", False)
                 if not self.moving:
                     return
 
@@ -335,13 +349,19 @@ class Daemon:
         self.t_s = t
         self.last_jitter_ns = timing.jitter_ns
         started = time.monotonic_ns()
-        self.runner.cycle(t)
+        try:
+            self.runner.cycle(t)
+        except Exception as exc:  # the bus, a backend, the core, the supervisor: a fault
+            self._internal(exc, "in the cycle", True)
         self.stats.record(timing.jitter_ns, time.monotonic_ns() - started, timing.skipped)
-        if timing.skipped and self.runner.supervise:
-            streak = self.supervisor.overruns(timing.k, timing.skipped)
-            if streak is not None:
-                self.runner.trip(streak)
-        self._after_cycle(t)
+        try:
+            if timing.skipped and self.runner.supervise:
+                streak = self.supervisor.overruns(timing.k, timing.skipped)
+                if streak is not None:
+                    self.runner.trip(streak)
+            self._after_cycle(t)
+        except Exception as exc:  # the planner, a fault reaction, the telemetry: a fault
+            self._internal(exc, "between cycles", False)
         try:
             self.server.service(service_until_ns)
         except Exception:  # a bug in the command server: the cycle and recorder go on
@@ -352,6 +372,31 @@ class Daemon:
         if self.recorder.busy:  # a flight recording is written in what is left
             self.recorder.step(service_until_ns)
         return t
+
+    def _internal(self, exc: Exception, where: str, in_cycle: bool) -> None:
+        """An exception escaped the cycle or the work after it: an ``internal`` fault with
+        the torque off, the drives told to disable (no I/O here: the next RPDOs carry it),
+        the usual reaction (a flight recording) and the traceback to the log's writer
+        thread (rendered there, not here). Never raises: the daemon goes on serving."""
+        self.internal_errors += 1
+        n = self.internal_errors
+        cause = f"internal error {where}: {type(exc).__name__}: {exc}"
+        self.bus.disable()
+        self.motion = "hold"
+        self.track_guard = None
+        self.runner.fail(cause, in_cycle)
+        if n <= 10 or n % 1000 == 0:  # a cause that stays raises every cycle
+            log.error("internal error", where=where, errors=n, cycle=self.runner.k,
+                      exc_info=exc)  # fmt: skip
+        report = self.runner.report
+        if report is not self.handled:
+            try:
+                self._react(report)
+            except Exception:  # the reaction itself failed (e.g. the core): drives off
+                self.handled = report
+                self.disabled_after = True
+                with contextlib.suppress(Exception):
+                    self.loop.reference = None  # nothing moving: reset is allowed
 
     def _start_due_dump(self) -> None:
         if self.dump_due is not None:
@@ -497,11 +542,8 @@ class Daemon:
                 protocol.OUTSIDE_LIMITS,
                 f"position {x1} m is outside the soft limits [{d.soft_min_m}, {d.soft_max_m}] m",
             )
+        limits = self._move_limits(p)
         m = self.config.move
-        limits = Limits(
-            vmax=p["vmax"] or m.vmax, amax=p["amax"] or m.amax,
-            jmax=p["jmax"] or m.jmax, smax=p["smax"] or m.smax,
-        )  # fmt: skip
         x0 = self.loop.target_m
         try:
             traj = plan(x0, x1, limits, m.profile)
@@ -512,6 +554,27 @@ class Daemon:
         self.motion = "move"
         self.stop_reason = None
         return {"from": x0, "to": x1, "duration": traj.duration, "start": t0}
+
+    def _move_limits(self, p: dict[str, Any]) -> Limits:
+        """A move's limits: the configuration's, or lower ones the request gives. A limit
+        above the configuration's is refused (−32602, naming the configured maximum),
+        never clipped: the client learns that its move would not run as asked."""
+        m = self.config.move
+        limits = {"vmax": m.vmax, "amax": m.amax, "jmax": m.jmax, "smax": m.smax}
+        units = {"vmax": "m/s", "amax": "m/s^2", "jmax": "m/s^3", "smax": "m/s^4"}
+        for name, configured in limits.items():
+            asked = p[name]
+            if asked is None:
+                continue
+            if asked > configured:
+                raise RpcError(
+                    protocol.INVALID_PARAMS,
+                    f"params.{name} must be at most move.{name} = {configured} {units[name]} "
+                    f"(the configuration's), got {asked}",
+                    {"field": f"params.{name}", "max": configured},
+                )
+            limits[name] = asked
+        return Limits(**limits)
 
     def _rpc_track(self, p: dict[str, Any]) -> Any:
         self._require_enabled()
@@ -734,6 +797,9 @@ class Daemon:
                 "errors": self.server_errors,
                 "telemetry_deferred": self.telemetry_deferred,
             },
+            "internal_errors": self.internal_errors,
+            "gc": self.collector.as_dict(),
+            "log": logs.counters(),
             "cycle": self.stats_cache,
         })  # fmt: skip
         return status
