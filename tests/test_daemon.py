@@ -63,14 +63,16 @@ class Rpc:
 def daemon(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], Path]]:
     path = tmp_path / "dmcd.sock"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "dmcd.cli", "run", "--socket", str(path)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
-    )  # fmt: skip
+    # stderr to a file, not a pipe: a pipe nobody drains fills up (64 KiB) mid-test
+    with (tmp_path / "stderr").open("wb") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "dmcd.cli", "run", "--socket", str(path)],
+            stdout=subprocess.DEVNULL, stderr=err, env=env,
+        )  # fmt: skip
     try:
         deadline = time.monotonic() + 30.0
         while not path.exists():
-            assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
+            assert proc.poll() is None, stderr_of(path)
             assert time.monotonic() < deadline, "the daemon did not open its socket in 30 s"
             time.sleep(0.05)
         yield proc, path
@@ -78,9 +80,11 @@ def daemon(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], Path]]:
         if proc.poll() is None:
             proc.kill()
         proc.wait(timeout=10)
-        for stream in (proc.stdout, proc.stderr):
-            if stream is not None:
-                stream.close()
+
+
+def stderr_of(path: Path) -> str:
+    """What the daemon whose socket is ``path`` wrote to stderr so far."""
+    return (path.parent / "stderr").read_text(errors="replace")
 
 
 def test_move_settles_then_sigterm_disables_and_exits_0(
@@ -109,7 +113,7 @@ def test_move_settles_then_sigterm_disables_and_exits_0(
         rpc.close()
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=15) == 0
-    err = proc.stderr.read().decode() if proc.stderr else ""
+    err = stderr_of(path)
     assert "drives disabled, NMT stopped" in err
     assert not path.exists()  # the socket is removed on the way out
 
@@ -253,5 +257,5 @@ def test_sigterm_mid_move_stops_within_the_limits_then_exits_0(
     assert proc.wait(timeout=15) == 0
     took = time.monotonic() - asked
     assert took < move["duration"] - 3.5 - 2.0  # it did not run the move to its end
-    err = proc.stderr.read().decode() if proc.stderr else ""
+    err = stderr_of(path)
     assert "stopping before exit" in err and "drives disabled, NMT stopped" in err
