@@ -193,8 +193,10 @@ def collect_young() -> None:
     gc.collect(0)
 
 
-GC_EVERY_S = (1.0, 10.0, 60.0)
-"""How often each generation (0, 1, 2) is collected by :class:`Collector`, at most."""
+GC_EVERY_S = (0.1, 5.0, 30.0)
+"""How often each generation (0, 1, 2) is collected by :class:`Collector`, at most. The
+young one often: its cost is per object in it, and each cycle adds one (its telemetry
+row, a tuple the collector examines once; ~0.3 µs each on the reference VM)."""
 GC_MARGIN_NS = 100_000
 """A collection starts only with twice its estimated cost plus this much time left."""
 GC_FIRST_ESTIMATE_NS = 150_000
@@ -224,6 +226,7 @@ class Collector:
         self.last_ns = [0, 0, 0]
         self.max_ns = [0, 0, 0]
         self.collections = [0, 0, 0]
+        self.freed = [0, 0, 0]  # unreachable objects found (cyclic garbage), per generation
         self.deferred = 0  # calls in which a due generation found too little time
         self._clock_ns = clock_ns
 
@@ -241,20 +244,22 @@ class Collector:
                 continue
             clock = self._clock_ns
             started = clock()
-            gc.collect(gen)
+            found = gc.collect(gen)
             took = clock() - started
             est = self.cost_ns[gen]
             self.cost_ns[gen] = took if took > est else est - ((est - took) >> 2)
             self.last_ns[gen] = took
             self.max_ns[gen] = max(self.max_ns[gen], took)
             self.collections[gen] += 1
+            self.freed[gen] += found
             for younger in range(gen + 1):
                 due_k[younger] = k + self.every[younger]
             return gen
         return -1
 
     def as_dict(self) -> dict[str, object]:
-        return {"collections": list(self.collections), "last_us": [n / 1e3 for n in self.last_ns],
+        return {"collections": list(self.collections), "freed": list(self.freed),
+                "last_us": [n / 1e3 for n in self.last_ns],
                 "max_us": [n / 1e3 for n in self.max_ns], "deferred": self.deferred}  # fmt: skip
 
 

@@ -203,13 +203,7 @@ class Daemon:
         while True:
             timing = clock.wait_next()
             t = self.step(timing, clock.next_deadline_ns() - SERVICE_MARGIN_NS)
-            # the GC is off in the cycle: every generation is collected here, when it fits
-            self.collector.run(timing.k, clock.next_deadline_ns() - time.monotonic_ns())
-            if timing.k % 1000 == 0:  # the README's promise: anomalies logged between cycles
-                try:
-                    self.backend.report()
-                except Exception as exc:
-                    self._internal(exc, "reporting the bus anomalies", False)
+            self.idle(timing.k, clock.next_deadline_ns() - time.monotonic_ns())
             if watchdog and t >= next_watchdog:
                 # healthy = the cycle keeps its period; a drive fault is reported, not fatal
                 cycles, skipped = stats.cycles - pinged[0], stats.skipped - pinged[1]
@@ -231,6 +225,17 @@ class Daemon:
                         self._internal(exc, "planning the exit stop", False)
                 if not self.moving:
                     return
+
+    def idle(self, k: int, time_left_ns: int) -> None:
+        """The work after cycle ``k``'s service window, with ``time_left_ns`` before the
+        next deadline: the GC (off in the cycle: every generation is collected here, each
+        when it fits) and, every 1000 cycles, the backend's anomaly report (logged)."""
+        self.collector.run(k, time_left_ns)
+        if k % 1000 == 0:
+            try:
+                self.backend.report()
+            except Exception as exc:
+                self._internal(exc, "reporting the bus anomalies", False)
 
     def _status_line(self, state: str) -> str:
         """The one line ``systemctl status`` shows for ``state``."""

@@ -1,0 +1,88 @@
+"""Memory stays flat with the GC frozen: cyclic garbage that outlives a young collection
+is freed by the daemon's :class:`dmcd.runtime.rt.Collector` between cycles.
+
+Lockstep daemon (``tests.test_faults.Harness``) under the soak's workload (status at
+100 Hz, a move every second) plus what a library may leave behind: a reference cycle
+that lives half a second (long enough to survive the young collection into the older
+generations), every 10 ms. The measure is the count of objects the collector tracks
+outside the frozen generation, sampled just after the collections (deterministic: the
+collector's clock is a fake, so every collection fits and runs on its schedule, whatever
+the host does). Young-only collection (what the daemon did before) is the control: it
+leaks the same workload's cycles.
+"""
+
+from __future__ import annotations
+
+import gc
+from collections import deque
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from dmcd.runtime import rt
+from dmcd.server.protocol import RpcError
+from tests.test_faults import Harness
+
+
+@pytest.fixture
+def harness(tmp_path: Path) -> Iterator[Harness]:
+    h = Harness(tmp_path, [])
+    try:
+        h.cycles(300)
+        yield h
+    finally:
+        h.close()
+
+
+def soak(h: Harness, collector: rt.Collector, seconds: float) -> list[int]:
+    """Run the workload; the tracked objects just after each second (before the next)."""
+    d = h.daemon
+    d.collector = collector
+    held: deque[dict[str, object]] = deque()
+    counts: list[int] = []
+    home = h.status()["target"]
+    sign = 1.0
+    rt.freeze_gc()
+    try:
+        for i in range(round(seconds / d.period)):
+            h.cycles(1)
+            d.idle(d.runner.k, 10**9)
+            if i % 10 == 0:
+                h.status()
+                cyclic: dict[str, object] = {}
+                cyclic["self"] = cyclic  # freed only by a collection, never by refcount
+                held.append(cyclic)
+                if len(held) > 50:  # dropped 0.5 s later: it survived young collections
+                    held.popleft()
+            if i % 1000 == 0:
+                try:
+                    h.call("move", position=home + sign * 0.001)
+                    sign = -sign
+                except RpcError:
+                    pass  # busy: the last move has not ended
+            if i % 1000 == 999:
+                counts.append(len(gc.get_objects()))
+        del cyclic
+    finally:
+        rt.thaw_gc()
+    return counts
+
+
+def test_older_generations_are_collected_between_cycles(harness: Harness) -> None:
+    period = harness.daemon.period
+    collector = rt.Collector(period, clock_ns=lambda: 0)  # every collection "fits"
+    counts = soak(harness, collector, 31.0)
+    assert collector.collections[2] >= 1 and collector.collections[1] >= 5
+    assert collector.freed[1] + collector.freed[2] > 1000  # the cycles that got old
+    # after the full collection at 30 s: as few as after the warm-up (within the 50 held)
+    assert counts[30] - counts[1] <= 100, counts
+    assert max(counts) - counts[1] <= 600, counts  # one 5 s generation-1 period's worth
+
+
+def test_young_only_collection_leaks_the_same_workload(harness: Harness) -> None:
+    """The control: the test above could fail. Young-only is the old behaviour."""
+    young_only = rt.Collector(harness.daemon.period, every_s=(0.1, 1e9, 1e9),
+                              clock_ns=lambda: 0)  # fmt: skip
+    counts = soak(harness, young_only, 8.0)
+    assert counts[7] - counts[1] >= 500, counts  # ~100 per second, never freed
