@@ -64,8 +64,12 @@ def pct(values: list[float], q: float) -> float:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=600.0, help="soak length (s)")
-    ap.add_argument("--warmup", type=float, default=None,
-                    help="seconds before the baseline (default: 10%% of the run, ≥ 20 s)")
+    ap.add_argument(
+        "--warmup",
+        type=float,
+        default=None,
+        help="seconds before the baseline (default: 10%% of the run, ≥ 20 s)",
+    )
     ap.add_argument("--poll-hz", type=float, default=100.0)
     ap.add_argument("--move-every", type=float, default=1.0, help="seconds between moves")
     ap.add_argument("--step", type=float, default=0.001, help="move length (m)")
