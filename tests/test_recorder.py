@@ -17,6 +17,7 @@ import random
 import statistics
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -369,7 +370,10 @@ def test_a_directory_under_a_file_fails_the_recording_not_the_caller(
     rec = Recorder(blocker / "sub", COLUMNS, sync_thread=sync_thread)
     rec.start("cannot write", make_rows(10), {})
     second = rec.start("neither", make_rows(10), {})
-    assert rec.step(time.monotonic_ns() + 10**9) is False
+    if sync_thread:  # the create fails in the I/O thread: counted once it has tried
+        assert rec.drain(10.0)
+    else:
+        assert rec.step(time.monotonic_ns() + 10**9) is False
     status = rec.status()
     assert (status["failed"], status["written"], status["pending"]) == (2, 0, 0)
     assert "creating failed: Not a directory" in status["errors"][0]
@@ -444,6 +448,66 @@ def test_close_abandons_what_is_not_written(tmp_path: Path, sync_thread: bool) -
     rec.close()
     assert files(tmp_path) == []
     assert not rec.busy
+
+
+def test_with_the_io_thread_no_file_call_is_made_from_the_caller(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    caller = threading.get_ident()
+    calls: list[tuple[str, int]] = []
+    for name in ("open", "write", "fsync", "close", "replace", "unlink"):
+        real = getattr(os, name)
+
+        def spy(*args: Any, _real: Any = real, _name: str = name) -> Any:
+            calls.append((_name, threading.get_ident()))
+            return _real(*args)
+
+        monkeypatch.setattr(os, name, spy)
+    rec = Recorder(tmp_path, COLUMNS, wall_ns=fixed_wall)
+    path = rec.start("off the thread", make_rows(2000), {})
+    while rec.busy:  # the daemon's way: short steps
+        rec.step(time.monotonic_ns() + 300_000)
+        time.sleep(0.0005)
+    monkeypatch.undo()
+    rec.close()
+    assert rec.written == 1 and path.exists()
+    names = {name for name, _ in calls}
+    assert {"open", "write", "fsync", "replace"} <= names
+    assert all(ident != caller for _, ident in calls), calls[:5]
+
+
+def test_a_stalled_disk_stalls_only_the_io_thread(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    stalled = threading.Event()
+    release = threading.Event()
+    real_write = os.write
+
+    def slow(fd: int, data: Any) -> int:
+        stalled.set()
+        release.wait(30.0)  # the disk does not answer
+        return real_write(fd, data)
+
+    monkeypatch.setattr(os, "write", slow)
+    rec = Recorder(tmp_path, COLUMNS, wall_ns=fixed_wall)
+    rows = make_rows(30_000)  # ~10 MB of CSV: more than the I/O queue may hold
+    path = rec.start("stalled", rows, {})
+    try:
+        for _ in range(3000):  # each step returns within its budget: none waits on the disk
+            rec.step(time.monotonic_ns() + 1_000_000)
+        assert stalled.wait(10.0)
+        assert rec.busy
+        status = rec.status()
+        # formatting stopped at the queue's bound: the rest of the snapshot waits for room
+        assert 0 < status["rows_written"] < len(rows)
+        held = rec._active.nbytes if rec._active is not None else 0
+        assert held <= (rec_mod.MAX_IO_CHUNKS + 2) * rec_mod.HAND_OVER_BYTES
+    finally:
+        release.set()
+    drain(rec)
+    rec.close()
+    assert rec.written == 1 and rec.failed == 0
+    assert same(read_recording(path)[2], rows)
 
 
 # -- deadlines ------------------------------------------------------------------------------

@@ -1,16 +1,20 @@
 """The flight recorder: the telemetry ring's last seconds, written as CSV on a fault or on
-request, a little at a time in the cycle thread's spare time.
+request: formatted a little at a time in the cycle thread's spare time, written to disk
+by a thread that does nothing else.
 
 Formatting 10 s × 1 kHz rows takes over 100 ms of CPU, far longer than a period, and a
 second Python thread doing it would hold the GIL against the cycle. So
 :meth:`Recorder.start` only keeps the snapshot (the caller's cheap list copy of the ring)
-and names the file, and :meth:`Recorder.step` formats and writes rows until a deadline,
-in batches sized from the measured cost per row. A file appears atomically: it is
+and names the file, and :meth:`Recorder.step` formats rows until a deadline, in batches
+sized from the measured cost per row. Every call that can block on the disk (creating
+the file, writing each formatted batch, the fsyncs, the rename, removing a failed temp
+file) runs in the I/O thread, which holds the GIL only between those calls: the batches
+reach it through a bounded queue (:data:`MAX_IO_CHUNKS`); when the disk is slow, the
+formatting waits for room (nothing is dropped; the snapshot is kept meanwhile). With
+``sync_thread=False`` everything runs inline in a step instead (started only before its
+deadline, but a blocking call is not bounded by it). A file appears atomically: it is
 written as a hidden temp file in the same directory, fsynced, renamed with
-:func:`os.replace`, and the directory fsynced. The syscalls that block on the disk (the
-two fsyncs: milliseconds on a real disk) run in a helper thread that does nothing else —
-they release the GIL — or, with ``sync_thread=False``, inline in a step (started only
-before its deadline, but not bounded by it).
+:func:`os.replace`, and the directory fsynced.
 
 A recording is a block of ``# key: value`` comment lines (``comment_lines`` says how many:
 ``numpy.genfromtxt(path, delimiter=",", names=True, skip_header=comment_lines)`` reads it),
@@ -148,8 +152,8 @@ class _Dump:
     """One recording on its way to disk."""
 
     __slots__ = (
-        "cause", "doing", "done", "error", "fd", "final", "header", "i", "name",
-        "nbytes", "phase", "renamed", "rows", "tmp", "utc",
+        "cause", "doing", "done", "error", "failure", "fd", "final", "header", "i",
+        "name", "nbytes", "phase", "renamed", "rows", "tmp", "utc",
     )  # fmt: skip
 
     def __init__(self, name: str, final: Path, cause: str, utc: str, rows: Sequence[Row],
@@ -167,33 +171,85 @@ class _Dump:
         self.nbytes = 0
         self.doing = "creating"
         self.done = False  # set by the sync thread
-        self.error: BaseException | None = None
+        self.error: BaseException | None = None  # set by the I/O thread
+        self.failure: BaseException | None = None  # the cycle thread's, awaiting the abort
         self.renamed = False
 
 
-class _Syncer:
-    """A thread that only makes finished files durable: fsync, close, rename, fsync the
-    directory. Those calls block on the disk with the GIL released."""
+MAX_IO_CHUNKS: Final = 8
+"""Hand-overs of formatted rows waiting for the I/O thread, at most (≤ 8 × ~256 KiB)."""
+HAND_OVER_BYTES: Final = 256 * 1024
+"""Formatted rows are handed to the I/O thread in chunks of about this size (or the
+recording's end): each hand-over wakes it, and its taking the GIL interrupts the cycle
+thread, so a few per recording, not one per step."""
+
+_CREATE, _APPEND, _CLOSE, _ABORT = range(4)  # the I/O thread's jobs
+
+
+class _IoThread:
+    """A thread for the calls that block on the disk: create, write, fsync, close,
+    rename, unlink. They release the GIL. Jobs run in order; after a failure the rest of
+    that recording's jobs are skipped, its temp file removed, and the error handed back
+    (``dump.error``, then ``dump.done``)."""
 
     def __init__(self) -> None:
-        self._jobs: queue.SimpleQueue[_Dump | None] = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._run, name="dmcd-recorder-sync", daemon=True)
+        self._jobs: queue.SimpleQueue[tuple[int, _Dump, bytes] | None] = queue.SimpleQueue()
+        self.submitted = 0  # written by the cycle thread only
+        self.completed = 0  # written by the I/O thread only
+        self._thread = threading.Thread(target=self._run, name="dmcd-recorder-io", daemon=True)
         self._thread.start()
 
-    def submit(self, dump: _Dump) -> None:
-        self._jobs.put(dump)
+    @property
+    def outstanding(self) -> int:
+        return self.submitted - self.completed
+
+    def submit(self, job: int, dump: _Dump, data: bytes = b"") -> None:
+        self.submitted += 1
+        self._jobs.put((job, dump, data))
 
     def close(self, timeout_s: float) -> None:
         self._jobs.put(None)
         self._thread.join(timeout_s)
 
     def _run(self) -> None:
-        while (dump := self._jobs.get()) is not None:
+        while (item := self._jobs.get()) is not None:
+            job, dump, data = item
             try:
-                _publish(dump)
+                if not dump.done:
+                    self._do(job, dump, data)
             except BaseException as exc:  # handed back to the cycle thread, never lost
+                _discard(dump)
                 dump.error = exc
+                dump.done = True
+            self.completed += 1
+
+    @staticmethod
+    def _do(job: int, dump: _Dump, data: bytes) -> None:
+        if job == _CREATE:
+            dump.doing = "creating"
+            flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC
+            dump.fd = os.open(dump.tmp, flags, FILE_MODE)
+            dump.doing = "writing"
+            _write_all(dump.fd, dump.header)
+        elif job == _APPEND:
+            _write_all(dump.fd, data)
+        elif job == _CLOSE:
+            _publish(dump)
             dump.done = True
+        else:  # _ABORT: the cycle thread gave up on it (a formatting error, close)
+            _discard(dump)
+            dump.done = True
+
+
+def _discard(dump: _Dump) -> None:
+    """Close and remove a recording's temp file (never raises)."""
+    if dump.fd >= 0:
+        fd, dump.fd = dump.fd, -1
+        with contextlib.suppress(OSError):
+            os.close(fd)
+    if not dump.renamed:
+        with contextlib.suppress(OSError):
+            os.unlink(dump.tmp)
 
 
 def _publish(dump: _Dump) -> None:
@@ -247,7 +303,9 @@ class Recorder:
         self.dropped = 0
         self.stale_removed = remove_stale_temps(self.state_dir)
         self._index = list_recordings(self.state_dir)
-        self._syncer = _Syncer() if sync_thread else None
+        self._io = _IoThread() if sync_thread else None
+        self._out: list[bytes] = []  # formatted rows not yet handed to the I/O thread
+        self._out_bytes = 0
 
     # -- the cycle thread's calls ---------------------------------------------------------
 
@@ -296,7 +354,13 @@ class Recorder:
                 self._work(deadline_ns)
                 break
             except Exception as exc:  # never into the cycle: the recording fails, not the loop
-                self._fail(self._active, exc)  # then the next one, if there is time
+                dump = self._active
+                if self._io is None or dump.phase == _OPEN:
+                    self._fail(dump, exc)  # then the next one, if there is time
+                else:  # its file is the I/O thread's: removed there, then counted here
+                    dump.failure = exc
+                    dump.phase = _WAIT
+                    self._io.submit(_ABORT, dump)
         return self._active is not None
 
     # -- reading back ---------------------------------------------------------------------
@@ -345,32 +409,41 @@ class Recorder:
             now = time.monotonic_ns()
             if now >= end:
                 return False
-            active = self._active
-            if active is not None and active.phase == _WAIT and not active.done:
-                time.sleep(0.0002)  # the sync thread is on it
             self.step(min(now + budget_ns, end))
+            active, io = self._active, self._io
+            if (
+                active is not None
+                and io is not None
+                and ((active.phase == _WAIT and not active.done) or io.outstanding >= MAX_IO_CHUNKS)
+            ):
+                time.sleep(0.0002)  # the I/O thread is on it
         return True
 
     def close(self) -> None:
-        """Abandon what is not written (temp files removed) and stop the sync thread."""
+        """Abandon what is not written (temp files removed) and stop the I/O thread."""
         for dump in self._queue:
             self._reserved.discard(dump.name)
         self._queue.clear()
         active = self._active
+        if active is not None and self._io is not None and active.phase != _WAIT:
+            active.failure = RuntimeError("abandoned: the recorder closed")
+            active.phase = _WAIT
+            self._io.submit(_ABORT, active)  # after the jobs already queued for it
         if active is not None and active.phase == _WAIT:
             end = time.monotonic() + 5.0
             while not active.done and time.monotonic() < end:
                 time.sleep(0.001)
-        if self._syncer is not None:
-            self._syncer.close(5.0)
-            self._syncer = None
+        if self._io is not None:
+            self._io.close(5.0)
+            self._io = None
         if active is None:
             return
-        if active.phase == _WAIT and active.done and active.error is None:
+        failure = active.error or active.failure
+        if active.phase == _WAIT and active.done and failure is None:
             self._finish(active)
         elif active.phase != _WAIT or active.done:
-            self._fail(active, active.error or RuntimeError("abandoned: the recorder closed"))
-        else:  # the sync thread is stuck in the kernel: leave it the file descriptor
+            self._fail(active, failure or RuntimeError("abandoned: the recorder closed"))
+        else:  # the I/O thread is stuck in the kernel: leave it the file descriptor
             self._active = None
             self.failed += 1
             self.errors.append(f"{active.name}: {active.doing} did not end within 5 s")
@@ -403,6 +476,22 @@ class Recorder:
         return text.encode("utf-8", "backslashreplace")
 
     def _work(self, deadline_ns: int) -> None:
+        try:
+            self._steps(deadline_ns)
+        except BaseException:
+            self._out.clear()  # the recording fails: its rows are not written
+            self._out_bytes = 0
+            raise
+
+    def _hand_over(self, dump: _Dump) -> None:
+        """The formatted rows so far to the I/O thread, in one job."""
+        io = self._io
+        if self._out and io is not None:
+            io.submit(_APPEND, dump, b"".join(self._out))
+        self._out.clear()
+        self._out_bytes = 0
+
+    def _steps(self, deadline_ns: int) -> None:
         clock = self._clock_ns
         now = clock()
         first = True  # the step's first batch
@@ -410,11 +499,18 @@ class Recorder:
             dump = self._active
             if dump is None:
                 return
+            io = self._io
+            if io is not None and dump.done and dump.phase != _WAIT:
+                dump.phase = _WAIT  # the I/O thread failed it: its error is taken below
             phase = dump.phase
             if phase == _WRITE:
                 if not self._write_batch(dump, now, deadline_ns, first):
                     return
                 first = False
+            elif phase == _OPEN and io is not None:
+                io.submit(_CREATE, dump)
+                dump.nbytes = len(dump.header)
+                dump.phase = _WRITE
             elif phase == _OPEN:
                 dump.doing = "creating"
                 flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC
@@ -424,9 +520,10 @@ class Recorder:
                 dump.nbytes = len(dump.header)
                 dump.phase = _WRITE
             elif phase == _SYNC:
-                if self._syncer is not None:
+                if io is not None:
+                    self._hand_over(dump)
                     dump.phase = _WAIT
-                    self._syncer.submit(dump)
+                    io.submit(_CLOSE, dump)
                     return
                 dump.doing = "syncing"
                 os.fsync(dump.fd)
@@ -440,11 +537,12 @@ class Recorder:
                 dump.doing = "syncing the directory"
                 _fsync_dir(self.state_dir)
                 self._finish(dump)
-            else:  # _WAIT: the sync thread has it
+            else:  # _WAIT: the I/O thread has it
                 if not dump.done:
                     return
-                if dump.error is not None:
-                    self._fail(dump, dump.error)
+                failure = dump.error or dump.failure
+                if failure is not None:
+                    self._fail(dump, failure)
                 else:
                     self._finish(dump)
             now = clock()
@@ -453,7 +551,11 @@ class Recorder:
         """Format and write rows for half the time left at the measured cost per row (a
         last row if one fits), so batches shrink toward the deadline and a costlier batch
         overshoots by little; the first batches are 1, 2, 4, ... rows while the cost is
-        learnt, then at most MAX_BATCH_ROWS. False when no row fits."""
+        learnt, then at most MAX_BATCH_ROWS. False when no row fits, or the I/O thread's
+        queue is full (the disk is slow: the formatting waits, nothing is dropped)."""
+        io = self._io
+        if io is not None and io.outstanding >= MAX_IO_CHUNKS:
+            return False
         est = self._row_ns
         left = deadline_ns - now
         fit = (left // (2 * est) or left // est) if est else 1
@@ -472,7 +574,13 @@ class Recorder:
             except TypeError:  # not all plain floats: the slow way, never an exception
                 text = "\n".join([",".join(map(_cell, row)) for row in batch]) + "\n"
             data = text.encode("ascii", "backslashreplace")
-            _write_all(dump.fd, data)
+            if io is not None:
+                self._out.append(data)
+                self._out_bytes += len(data)
+                if self._out_bytes >= HAND_OVER_BYTES:
+                    self._hand_over(dump)
+            else:
+                _write_all(dump.fd, data)
             dump.nbytes += len(data)
             dump.i = j
             per = min(max((self._clock_ns() - now) // (j - i), 1), MAX_ROW_NS)
@@ -498,13 +606,8 @@ class Recorder:
         if self._active is dump:
             self._next()
         self._reserved.discard(dump.name)
-        if dump.fd >= 0:
-            fd, dump.fd = dump.fd, -1
-            with contextlib.suppress(OSError):
-                os.close(fd)
-        if not dump.renamed:
-            with contextlib.suppress(OSError):
-                os.unlink(dump.tmp)
+        if self._io is None:  # inline; else the I/O thread has removed it already
+            _discard(dump)
         self.failed += 1
         self.errors.append(f"{dump.name}: {dump.doing} failed: {_reason(exc)}")
 
