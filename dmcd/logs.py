@@ -187,6 +187,12 @@ def configure(level: int = logging.INFO, stream: TextIO | None = None,
     return writer
 
 
+def set_queue_lines(max_lines: int) -> None:
+    """Bound the queue at ``max_lines`` from now on (``daemon.log_queue_lines``)."""
+    if _writer is not None:
+        _writer.max_lines = max_lines
+
+
 def counters() -> dict[str, int]:
     """The log queue's counters: queued, written, dropped (queue full), errors."""
     if _writer is None:

@@ -34,6 +34,7 @@ def run_daemon(args: argparse.Namespace) -> int:
     logs.configure()
     try:
         config = load_config(args.config, args.overrides)
+        logs.set_queue_lines(config.daemon.log_queue_lines)
         return Daemon(config, args.socket).run()
     finally:  # the last lines (drives disabled) out, unless nobody reads stderr
         logs.flush(2.0)

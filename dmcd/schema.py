@@ -183,6 +183,7 @@ class DaemonConfig:
     # else ~/.local/state/dmcd
     state_dir: str = ""
     recorder_seconds: float = 10.0  # the flight recorder's span of per-cycle telemetry
+    log_queue_lines: int = 1024  # log lines waiting for the writer; beyond: dropped, counted
 
     def __post_init__(self) -> None:
         for name in ("soft_min_m", "soft_max_m", "start_position_m"):
@@ -205,6 +206,9 @@ class DaemonConfig:
         r = self.recorder_seconds
         if not (isinstance(r, int | float) and 0.1 <= r <= 600.0):
             raise ConfigError(f"recorder_seconds must be in [0.1, 600] s, got {r!r}")
+        q = self.log_queue_lines
+        if not (isinstance(q, int) and not isinstance(q, bool) and 1 <= q <= 1_000_000):
+            raise ConfigError(f"log_queue_lines must be an integer in 1..1000000, got {q!r}")
 
 
 @dataclass(frozen=True)

@@ -326,7 +326,9 @@ def test_a_drive_fault_keeps_the_watchdog_fed_and_shows_in_status(start: Start) 
     """A latched drive fault is the daemon's to report and ``reset``'s to clear: the cycle
     is healthy, so WATCHDOG=1 goes on (else systemd would restart the daemon, re-enable
     the drives and lose the fault), and STATUS= says what is wrong."""
-    service = start("--set", "drives.torque_max_nm=2.0")
+    # the fast move's limits are the configuration's: a move may not exceed them
+    fast = ("move.vmax=2.0", "move.amax=200.0", "move.jmax=1e5", "move.smax=1e6")
+    service = start("--set", "drives.torque_max_nm=2.0", *(a for kv in fast for a in ("--set", kv)))
     ready = service.wait_ready()
     time.sleep(3 * WATCHDOG_S)
     faulted_at, fault = _fault_by_overcurrent(service)

@@ -90,6 +90,7 @@ def test_the_daemon_keeps_its_cycle_while_nobody_reads_its_stderr(tmp_path: Path
         [sys.executable, "-m", "dmcd.cli", "run", "--socket", str(path),
          "--set", f"daemon.state_dir={tmp_path / 'state'}",
          "--set", "daemon.recorder_seconds=0.1",
+         "--set", "daemon.log_queue_lines=64",  # full within the 10 s on a slow host too
          # every enable faults at once: a following error beyond 1 nm while holding
          "--set", "supervisor.min_ferror_m=1e-9", "--set", "supervisor.ferror_m=1e-9"],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
