@@ -72,7 +72,9 @@ def main() -> int:
     )
     ap.add_argument("--poll-hz", type=float, default=100.0)
     ap.add_argument("--move-every", type=float, default=1.0, help="seconds between moves")
-    ap.add_argument("--step", type=float, default=0.001, help="move length (m)")
+    ap.add_argument(
+        "--step", type=float, default=0.0002, help="move length (m): 0.94 s with the default limits"
+    )
     ap.add_argument("--limit-mib", type=float, default=1.0)
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     args = ap.parse_args()
@@ -102,19 +104,19 @@ def main() -> int:
         home = rpc.call("status")["result"]["target"]
         start = time.monotonic()
         next_poll = next_move = next_rss = start
-        sign = 1.0
+        away = True  # moves alternate between home + step and home
         while (now := time.monotonic()) - start < args.seconds:
             if now >= next_rss:
                 rss.append((now - start, rss_kib(proc.pid)))
                 next_rss += 1.0
             if now >= next_move:
                 t0 = time.perf_counter()
-                doc = rpc.call("move", position=home + sign * args.step)
+                doc = rpc.call("move", position=home + args.step if away else home)
                 move_rtt.append(time.perf_counter() - t0)
                 if "error" in doc:
                     busy += doc["error"]["code"] == -32002
                     faulted += doc["error"]["code"] == -32003
-                sign = -sign
+                away = not away
                 next_move += args.move_every
             if now >= next_poll:
                 t0 = time.perf_counter()

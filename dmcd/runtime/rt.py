@@ -18,6 +18,7 @@ import os
 import platform
 import resource
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -199,6 +200,8 @@ young one often: its cost is per object in it, and each cycle adds one (its tele
 row, a tuple the collector examines once; ~0.3 µs each on the reference VM)."""
 GC_MARGIN_NS = 100_000
 """A collection starts only with twice its estimated cost plus this much time left."""
+GC_RECENT = 256
+"""Collections per generation whose cost :meth:`Collector.as_dict` summarises."""
 GC_FIRST_ESTIMATE_NS = 150_000
 """A generation's cost until one collection of it has been measured."""
 
@@ -228,7 +231,9 @@ class Collector:
         self.collections = [0, 0, 0]
         self.freed = [0, 0, 0]  # unreachable objects found (cyclic garbage), per generation
         self.deferred = 0  # calls in which a due generation found too little time
+        self.recent: tuple[deque[int], ...] = tuple(deque(maxlen=GC_RECENT) for _ in range(3))
         self._clock_ns = clock_ns
+        self._summary: dict[str, object] | None = None  # as_dict's, until the next run
 
     def run(self, k: int, time_left_ns: int) -> int:
         """At cycle ``k`` with ``time_left_ns`` before the next deadline: the oldest due
@@ -241,6 +246,7 @@ class Collector:
                 continue
             if time_left_ns < 2 * self.cost_ns[gen] + GC_MARGIN_NS:
                 self.deferred += 1
+                self._summary = None
                 continue
             clock = self._clock_ns
             started = clock()
@@ -252,15 +258,29 @@ class Collector:
             self.max_ns[gen] = max(self.max_ns[gen], took)
             self.collections[gen] += 1
             self.freed[gen] += found
+            self.recent[gen].append(took)
+            self._summary = None
             for younger in range(gen + 1):
                 due_k[younger] = k + self.every[younger]
             return gen
         return -1
 
     def as_dict(self) -> dict[str, object]:
-        return {"collections": list(self.collections), "freed": list(self.freed),
-                "last_us": [n / 1e3 for n in self.last_ns],
-                "max_us": [n / 1e3 for n in self.max_ns], "deferred": self.deferred}  # fmt: skip
+        """Counters and costs per generation (µs; p50/p99 over the last GC_RECENT); built
+        again only after a collection (status may ask every cycle)."""
+        if self._summary is None:
+
+            def pct(gen: int, q: float) -> float:
+                ordered = sorted(self.recent[gen])
+                return ordered[round(q * (len(ordered) - 1))] / 1e3 if ordered else 0.0
+
+            self._summary = {
+                "collections": list(self.collections), "freed": list(self.freed),
+                "p50_us": [pct(g, 0.5) for g in range(3)],
+                "p99_us": [pct(g, 0.99) for g in range(3)],
+                "max_us": [n / 1e3 for n in self.max_ns], "deferred": self.deferred,
+            }  # fmt: skip
+        return self._summary
 
 
 def thaw_gc() -> None:
