@@ -86,3 +86,33 @@ def test_young_only_collection_leaks_the_same_workload(harness: Harness) -> None
                               clock_ns=lambda: 0)  # fmt: skip
     counts = soak(harness, young_only, 8.0)
     assert counts[7] - counts[1] >= 500, counts  # ~100 per second, never freed
+
+
+def test_a_collection_runs_only_where_twice_its_cost_fits() -> None:
+    """The schedule on a fake clock: each gc.collect "costs" what the clock says."""
+    cost = {"ns": 0}
+    now = {"ns": 0}
+
+    def clock() -> int:
+        now["ns"] += cost["ns"]  # a collection is read before and after: it took "cost"
+        return now["ns"]
+
+    col = rt.Collector(1e-3, every_s=(0.1, 1.0, 2.0), clock_ns=clock)
+    first = rt.GC_FIRST_ESTIMATE_NS
+    assert col.run(99, 10**9) == -1  # nothing due yet
+    assert col.run(100, 2 * first + rt.GC_MARGIN_NS - 1) == -1  # due, but no room
+    assert col.deferred == 1
+    cost["ns"] = 40_000
+    assert col.run(100, 2 * first + rt.GC_MARGIN_NS) == 0
+    assert col.cost_ns[0] == first - (first - 40_000) // 4  # down by a quarter
+    assert col.run(101, 10**9) == -1  # the next young one is due at 200
+    # at 2000 every generation is due: the oldest runs, and covers the younger ones
+    assert col.run(2000, 10**9) == 2
+    assert col.due_k == [2100, 3000, 4000]
+    # a costlier run raises the estimate at once: the next needs twice that room
+    cost["ns"] = 500_000
+    assert col.run(2100, 10**9) == 0 and col.cost_ns[0] == 500_000
+    assert col.run(2200, 1_000_000) == -1  # 2 × 500 µs + margin does not fit in 1 ms
+    summary = col.as_dict()
+    assert summary["collections"] == [2, 0, 1] and summary["deferred"] == 2
+    assert summary["max_us"] == [500.0, 0.0, 40.0]

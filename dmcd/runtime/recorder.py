@@ -377,7 +377,9 @@ class Recorder:
         self._index = list_recordings(self.state_dir)
 
     def status(self) -> dict[str, Any]:
-        """What the recorder is doing and what went wrong (the newest errors)."""
+        """What the recorder is doing and what went wrong (the newest errors);
+        ``rows_written`` counts the active recording's rows formatted so far (with the I/O
+        thread, some may still be on their way to the disk)."""
         active = self._active
         return {
             "state_dir": str(self.state_dir),
