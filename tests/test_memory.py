@@ -104,7 +104,8 @@ def test_a_collection_runs_only_where_twice_its_cost_fits() -> None:
     assert col.deferred == 1
     cost["ns"] = 40_000
     assert col.run(100, 2 * first + rt.GC_MARGIN_NS) == 0
-    assert col.cost_ns[0] == first - (first - 40_000) // 4  # down by a quarter
+    lowered = first - (first >> 4)  # by the refusal
+    assert col.cost_ns[0] == lowered - ((lowered - 40_000) >> 2)  # down by a quarter
     assert col.run(101, 10**9) == -1  # the next young one is due at 200
     # at 2000 every generation is due: the oldest runs, and covers the younger ones
     assert col.run(2000, 10**9) == 2
@@ -116,3 +117,11 @@ def test_a_collection_runs_only_where_twice_its_cost_fits() -> None:
     summary = col.as_dict()
     assert summary["collections"] == [2, 0, 1] and summary["deferred"] == 2
     assert summary["max_us"] == [500.0, 0.0, 40.0]
+    # each refusal lowers the estimate by 1/16: a preempted run does not block it for good
+    assert col.cost_ns[0] == 500_000 - (500_000 >> 4)
+    cost["ns"] = 40_000
+    k = 2200
+    while col.run(k, 1_000_000) == -1:
+        k += 1
+        assert k < 2200 + 20, col.cost_ns
+    assert col.collections[0] == 3 and col.cost_ns[0] < 450_000

@@ -213,7 +213,9 @@ class Collector:
     A due generation runs only when twice its estimated cost (the last measured, raised at
     once by a costlier run and lowered by a quarter of the difference by a cheaper one)
     plus :data:`GC_MARGIN_NS` fits; otherwise it waits for a cycle with room (counted in
-    ``deferred``) while a younger due one that fits runs instead. Collecting a generation
+    ``deferred``; each refusal lowers the estimate by 1/16, so that a run the host
+    preempted cannot keep it from running for good) while a younger due one that fits
+    runs instead. Collecting a generation
     collects the younger ones too. Generation 2 frees the cyclic garbage that survives the
     younger collections (after ``gc.freeze`` it holds only what was made since)."""
 
@@ -246,7 +248,9 @@ class Collector:
                 continue
             if time_left_ns < 2 * self.cost_ns[gen] + GC_MARGIN_NS:
                 self.deferred += 1
-                self._summary = None
+                # down by 1/16 per refusal: one run the host preempted (a cost far above
+                # its true one) must not keep the generation from ever running again
+                self.cost_ns[gen] -= self.cost_ns[gen] >> 4
                 continue
             clock = self._clock_ns
             started = clock()
@@ -278,9 +282,9 @@ class Collector:
                 "collections": list(self.collections), "freed": list(self.freed),
                 "p50_us": [pct(g, 0.5) for g in range(3)],
                 "p99_us": [pct(g, 0.99) for g in range(3)],
-                "max_us": [n / 1e3 for n in self.max_ns], "deferred": self.deferred,
+                "max_us": [n / 1e3 for n in self.max_ns],
             }  # fmt: skip
-        return self._summary
+        return {**self._summary, "deferred": self.deferred}
 
 
 def thaw_gc() -> None:
