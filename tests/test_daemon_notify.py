@@ -306,7 +306,7 @@ def test_watchdog_pid_of_another_process_means_no_pings(start: Start) -> None:
 
 
 def _fault_by_overcurrent(service: Service) -> tuple[float, str]:
-    """A real drive fault, from outside: with drives.torque_max_nm=2.0 the controller may
+    """A real drive fault, from outside: with drives.torque_max_nm=1.5 the controller may
     ask for more than the simulated EPOS3's fixed 0.75 N·m overcurrent trip, and this
     move does: EMCY 0x2310, the drive goes to FAULT, the daemon latches the fault."""
     move = _call(service, "move", position=0.2, vmax=2.0, amax=200.0, jmax=1e5, smax=1e6)
@@ -328,7 +328,9 @@ def test_a_drive_fault_keeps_the_watchdog_fed_and_shows_in_status(start: Start) 
     the drives and lose the fault), and STATUS= says what is wrong."""
     # the fast move's limits are the configuration's: a move may not exceed them
     fast = ("move.vmax=2.0", "move.amax=200.0", "move.jmax=1e5", "move.smax=1e6")
-    service = start("--set", "drives.torque_max_nm=2.0", *(a for kv in fast for a in ("--set", kv)))
+    # 1.5 N·m needs 60 A at 0.025 N·m/A: the configuration must say the drive can give it
+    over = ("drives.torque_max_nm=1.5", "drives.current_limit_a=60", *fast)
+    service = start(*(a for kv in over for a in ("--set", kv)))
     ready = service.wait_ready()
     time.sleep(3 * WATCHDOG_S)
     faulted_at, fault = _fault_by_overcurrent(service)
