@@ -170,9 +170,9 @@ supervisor:
   frozen_cycles: 20            # an encoder unchanged this long while the reference moves
   frozen_speed_m_s: 0.005
   drive_heartbeat_factor: 2.5  # a drive heartbeat lost after this x drives.drive_heartbeat_ms
-  # a non-real-time host (a laptop, a VM): a single stall under 0.4 s passes (beyond it
-  # the simulated drives' heartbeat consumers, 0.5 s, would quick-stop as real ones do),
-  # losing 40 % of the deadlines does not; the real cart (cart.yaml): 100 within 1000
+  # a non-real-time host (a laptop, a VM): a single stall under 0.4 s passes (the
+  # simulated drives' heartbeat consumers, 1 s, quick-stop beyond 0.9 s as real ones
+  # would), losing 40 % of the deadlines does not; the real cart (cart.yaml): 100 in 1000
   overrun_skipped: 400         # this many deadlines skipped ...
   overrun_window_cycles: 1000  # ... within this many cycles
   quickstop_amax: 0.2

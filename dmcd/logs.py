@@ -138,7 +138,11 @@ _writer: LogWriter | None = None
 
 
 def _pass_dict(logger: Any, name: str, event: MutableMapping[str, Any]) -> Any:
-    """The last processor in the caller: the event dict itself goes to the writer."""
+    """The last processor in the caller: the event dict itself goes to the writer. An
+    ``exc_info=True`` (``log.exception``) is resolved here, where the exception is
+    active: in the writer thread ``sys.exc_info()`` would find none."""
+    if event.get("exc_info") is True:
+        event["exc_info"] = sys.exc_info()[1] or False
     return (event,), {}
 
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -63,25 +64,40 @@ class SimDrives:
 
     def __init__(self, ns: NetNs, tmp: Path) -> None:
         self.err = tmp / "sim-drives.err"
-        self.proc = subprocess.Popen(
-            ns.command([sys.executable, "-m", "dmcd.cli", "sim-drives", "--channel", GROUP,
-                        "--fifo-priority", "70", *SETS]),
-            stdout=subprocess.PIPE, stderr=self.err.open("w"), text=True, env=env(),
-        )  # fmt: skip
+        with self.err.open("w") as err:  # the child has its own copy of the descriptor
+            self.proc = subprocess.Popen(
+                ns.command([sys.executable, "-m", "dmcd.cli", "sim-drives", "--channel", GROUP,
+                            "--fifo-priority", "70", *SETS]),
+                stdout=subprocess.PIPE, stderr=err, env=env(),
+            )  # fmt: skip
         self.seen: list[dict[str, Any]] = []
+        self._pending: list[dict[str, Any]] = []  # read, not yet handed out by until()
+        self._partial = b""
 
-    def until(self, event: str, timeout_s: float, count: int = 1) -> list[dict[str, Any]]:
-        """Events up to the ``count``-th ``event`` (bounded: a readline blocks only while
-        the process lives, and it prints at least a line per state request)."""
+    def _next(self, deadline: float) -> dict[str, Any] | None:
+        """The next event, waiting at most until ``deadline`` (select: never blocks on a
+        process that lives but says nothing)."""
         stdout = self.proc.stdout
         assert stdout is not None
+        while not self._pending:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                return None
+            ready, _, _ = select.select([stdout], [], [], remaining)
+            if not ready:
+                return None
+            chunk = os.read(stdout.fileno(), 65536)
+            if not chunk:
+                return None  # it ended
+            *lines, self._partial = (self._partial + chunk).split(b"\n")
+            self._pending.extend(json.loads(line) for line in lines if line.strip())
+        return self._pending.pop(0)
+
+    def until(self, event: str, timeout_s: float, count: int = 1) -> list[dict[str, Any]]:
+        """Events up to the ``count``-th ``event``, within ``timeout_s``."""
         out: list[dict[str, Any]] = []
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            line = stdout.readline()
-            if not line:
-                break
-            doc = json.loads(line)
+        while (doc := self._next(deadline)) is not None:
             out.append(doc)
             self.seen.append(doc)
             if sum(e["event"] == event for e in out) >= count:
@@ -97,15 +113,20 @@ class SimDrives:
 def start_daemon(ns: NetNs, tmp: Path) -> tuple[subprocess.Popen[bytes], Path, Path]:
     path = tmp / "dmcd.sock"
     err = tmp / "dmcd-run.err"
-    proc = subprocess.Popen(
-        ns.command([sys.executable, "-m", "dmcd.cli", "run", "--socket", str(path), *SETS]),
-        stdout=subprocess.DEVNULL, stderr=err.open("w"), env=env(),
-    )  # fmt: skip
-    deadline = time.monotonic() + 30.0
-    while not path.exists():
-        assert proc.poll() is None, f"dmcd run ended: {err.read_text()[-3000:]}"
-        assert time.monotonic() < deadline, "dmcd run did not open its socket in 30 s"
-        time.sleep(0.05)
+    with err.open("w") as stderr:
+        proc = subprocess.Popen(
+            ns.command([sys.executable, "-m", "dmcd.cli", "run", "--socket", str(path), *SETS]),
+            stdout=subprocess.DEVNULL, stderr=stderr, env=env(),
+        )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 30.0
+        while not path.exists():
+            assert proc.poll() is None, f"dmcd run ended: {err.read_text()[-3000:]}"
+            assert time.monotonic() < deadline, "dmcd run did not open its socket in 30 s"
+            time.sleep(0.05)
+    except BaseException:
+        reap(proc)
+        raise
     return proc, path, err
 
 
@@ -137,8 +158,9 @@ def test_a_move_settles_and_stalls_of_the_master_keep_the_cart_rolling(
     tmp_path: Path,
 ) -> None:
     daemon, path, err = start_daemon(netns, tmp_path)
-    rpc = Rpc(path)
+    rpc: Rpc | None = None
     try:
+        rpc = Rpc(path)
         status = rpc.call("status")["result"]
         assert status["state"] == "holding", status
         assert [d["state"] for d in status["drives"]] == ["OPERATION_ENABLED"] * 2
@@ -171,10 +193,14 @@ def test_a_move_settles_and_stalls_of_the_master_keep_the_cart_rolling(
         status = rpc.call("status")["result"]
         true = sim.state()
     finally:
-        rpc.close()
+        if rpc is not None:
+            rpc.close()
         daemon.send_signal(signal.SIGCONT)
         daemon.send_signal(signal.SIGTERM)
-        code = daemon.wait(timeout=15)
+        try:
+            code = daemon.wait(timeout=15)
+        finally:
+            reap(daemon)  # never left running (FIFO 80, memory locked) in a dead namespace
     for before, after in stalls:
         # no SYNC came (one already queued at the SIGSTOP may), yet the cart rolled on:
         # the drives' clock is the wall clock, the plant moved under the last torques
@@ -228,7 +254,8 @@ def test_dmcd_run_killed_mid_move_the_drives_take_the_torque_off(
         # the last frame (a SYNC or RPDO) came up to one heartbeat period after it
         assert (timeout_s - HEARTBEAT_MS / 1000 - 0.002 <= e["after_last_master_frame_s"]
                 <= timeout_s + 0.1), e  # fmt: skip
-    zero = sim.until("torque_zero", 10.0)[-1]
+    zeros = [e for e in got if e["event"] == "torque_zero"]  # it may come before an EMCY
+    zero = zeros[0] if zeros else sim.until("torque_zero", 10.0)[-1]
     assert all(state != "OPERATION_ENABLED" for state in zero["states"]), zero
     end = sim.state()
     deadline = time.monotonic() + 5.0

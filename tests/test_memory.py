@@ -125,3 +125,13 @@ def test_a_collection_runs_only_where_twice_its_cost_fits() -> None:
         k += 1
         assert k < 2200 + 20, col.cost_ns
     assert col.collections[0] == 3 and col.cost_ns[0] < 450_000
+    # never below the usual cost, though: one that truly needs more than the time left
+    # keeps waiting (deferred) instead of overrunning a deadline
+    slow = rt.Collector(1e-3, every_s=(0.1, 1.0, 2.0), clock_ns=clock)
+    cost["ns"] = 600_000
+    for k in (100, 200, 300):
+        assert slow.run(k, 10**9) == 0
+    assert slow.floor_ns[0] == 600_000
+    for k in range(400, 1000):  # (generation 1 is due at 1000)
+        assert slow.run(k, 1_000_000) == -1  # 2 × 600 µs + margin never fits in 1 ms
+    assert slow.cost_ns[0] == 600_000 and slow.deferred == 600

@@ -33,6 +33,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import pytest
@@ -172,15 +173,14 @@ def running_daemon(tmp: Path) -> Iterator[Daemon]:
     # the overrun fault on its default (the simulation's: 400 deadlines skipped within
     # 1000 cycles, which a VM's stall of 0.1 s or more rides out; test_stall shows it)
     command = [sys.executable, "-m", "dmcd.cli", "run", "--socket", str(path)]
-    proc = subprocess.Popen(
-        command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
-    )  # fmt: skip
+    log = tmp / "dmcd-run.err"  # a file: a pipe nobody reads would only lose the lines
+    with log.open("wb") as stderr:
+        proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=stderr, env=env)
     try:
         deadline = time.monotonic() + 30.0
         while not path.exists():
             if proc.poll() is not None:
-                err = proc.stderr.read().decode() if proc.stderr else ""
-                raise AssertionError(f"dmcd run exited: {err}")
+                raise AssertionError(f"dmcd run exited: {log.read_text()[-3000:]}")
             assert time.monotonic() < deadline, "the daemon did not open its socket in 30 s"
             time.sleep(0.05)
         daemon = Daemon(proc, path)
@@ -193,8 +193,6 @@ def running_daemon(tmp: Path) -> Iterator[Daemon]:
         if proc.poll() is None:
             proc.kill()
         proc.wait(timeout=10)
-        if proc.stderr is not None:
-            proc.stderr.close()
 
 
 def assert_holds(start: dict[str, Any], status: dict[str, Any]) -> None:
@@ -1034,10 +1032,14 @@ def test_a_cycle_that_always_overruns_still_gets_requests_in(
 
 
 def test_a_costly_line_put_off_does_not_hold_up_the_others(
-    harness: Callable[..., Harness],
+    harness: Callable[..., Harness], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A 30 kB line (budgeted ~0.7 ms) does not start with 0.3 ms left: it waits for a
-    fuller window, first in line, while a short request of another client is answered."""
+    fuller window, first in line, while a short request of another client is answered.
+    The server's clock stands still here, so that each window is exactly what it is given
+    (on the wall clock a host that preempts the test eats the 0.3 ms windows)."""
+    frozen_ns = time.monotonic_ns()
+    monkeypatch.setattr(ss, "time", SimpleNamespace(monotonic_ns=lambda: frozen_ns))
     calls: list[Any] = []
 
     def record(client: Client, r: Request) -> Any:
@@ -1051,13 +1053,13 @@ def test_a_costly_line_put_off_does_not_hold_up_the_others(
     costly.sendall(json.dumps({"jsonrpc": "2.0", "id": "costly", "method": "m",
                                "params": {"pad": pad}}).encode() + b"\n")  # fmt: skip
     for _ in range(20):  # read 8 KiB at a time, then framed, then put off
-        h.server.service(time.monotonic_ns() + 300_000)
+        h.server.service(frozen_ns + 300_000)
         if any(c.deferred for c in h.server.clients):
             break
     assert calls == [] and sum(c.deferred for c in h.server.clients) == 1
     cheap.sendall(req("cheap"))
-    h.server.service(time.monotonic_ns() + 300_000)
+    h.server.service(frozen_ns + 300_000)
     assert calls == ["cheap"]
-    h.server.service(time.monotonic_ns() + 10**9)  # a full window: its turn
+    h.server.service(frozen_ns + 10**9)  # a full window: its turn
     assert calls == ["cheap", "costly"]
     assert Lines(costly).read()["id"] == "costly" and Lines(cheap).read()["id"] == "cheap"

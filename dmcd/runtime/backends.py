@@ -133,8 +133,13 @@ def open_backend(
     x0_m: float,
     canlog: str | None = None,
     progress: Callable[[str], None] | None = None,
+    enable_drives: bool = True,
 ) -> Backend:
-    """The configured backend, set up and enabled, holding zero torque."""
+    """The configured backend, set up and enabled, holding zero torque.
+
+    ``enable_drives=False``: set up only; the caller enables with :func:`start_drives`
+    right before its first cycle (the daemon: after its heavy start-up work, so that no
+    full garbage collection holding the GIL stalls the heartbeat once it has begun)."""
     d = config.drives
     period = config.period_s
     stack = ExitStack()
@@ -142,7 +147,7 @@ def open_backend(
         direct = DirectDrives(config.plant, x0_m, period, d.torque_delay_cycles)
         return Backend(direct, direct.cart, stack)
     if d.bus in ("socketcan", "udp_multicast"):
-        return _open_real_bus(config, stack, canlog, progress)
+        return _open_real_bus(config, stack, canlog, progress, enable_drives)
     try:
         # no trailing digits: python-can's log writers read those as a channel number
         channel = f"dmcd-sim-{uuid.uuid4().hex}-virtual"
@@ -169,8 +174,10 @@ def open_backend(
         # the drives' clock is the master's cycle time (k·T, jumping over skipped
         # deadlines): a stalled master finds the cart where it rolled meanwhile
         sim.use_time_source(lambda: drives.t_s)
-        enable(drives, d.enable_timeout_cycles, period)  # lockstep: not paced
-        return Backend(drives, sim.cart, stack, drives, sim)
+        backend = Backend(drives, sim.cart, stack, drives, sim)
+        if enable_drives:
+            start_drives(backend, config)
+        return backend
     except BaseException:
         stack.close()
         raise
@@ -181,6 +188,7 @@ def _open_real_bus(
     stack: ExitStack,
     canlog: str | None,
     progress: Callable[[str], None] | None,
+    enable_drives: bool,
 ) -> Backend:
     """The real drives on socketcan (the cart PC), or drives in another process on
     udp_multicast (``dmcd sim-drives``; only inside a private network namespace, where its
@@ -212,10 +220,12 @@ def _open_real_bus(
             rx_timeout_s=d.rx_timeout_s, drive_heartbeat_timeout_s=heartbeat_timeout_s(config),
             follow_grace_cycles=d.max_missed_feedback,
         )  # fmt: skip
-        pacer = Pacer(config.period_s, time.monotonic_ns)
-        enable(drives, d.enable_timeout_cycles, config.period_s, pacer)
-        hold(drives, pacer, STARTUP_HOLD_S)
-        return Backend(drives, None, stack, drives)
+        backend = Backend(drives, None, stack, drives)
+        if enable_drives:
+            pacer = start_drives(backend, config)
+            assert pacer is not None
+            hold(drives, pacer, STARTUP_HOLD_S)  # the caller's first cycle takes over
+        return backend
     except BaseException:
         stack.close()
         raise
@@ -279,6 +289,23 @@ def enable(
 
     assert abs(drives.period_s - period_s) < 1e-12
     startup.enable(drives, max_cycles, pacer or Pacer(period_s, None))
+
+
+def start_drives(backend: Backend, config: Config) -> Pacer | None:
+    """Enable an opened backend's drives: back to back in lockstep (simulated drives in
+    this process, whose time is the SYNC's), else one cycle per absolute deadline at the
+    period (the pacer returned). The master's heartbeat starts with these cycles: the
+    caller's own cycles must follow at once (or :func:`hold`)."""
+    drives = backend.bus
+    if drives is None:
+        return None  # the direct backend: nothing to enable
+    d = config.drives
+    if backend.sim is not None:
+        enable(drives, d.enable_timeout_cycles, config.period_s)  # lockstep: not paced
+        return None
+    pacer = Pacer(config.period_s, time.monotonic_ns)
+    enable(drives, d.enable_timeout_cycles, config.period_s, pacer)
+    return pacer
 
 
 def hold(drives: CanopenDrives, pacer: Pacer, max_s: float) -> StartupKeeper:

@@ -177,6 +177,7 @@ class IsolatedMulticastBus(UdpMulticastBus):
             super().shutdown()
             raise
         self.own_frames_dropped = 0
+        self.foreign_datagrams = 0  # datagrams on the group that are no python-can frame
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if msg.is_fd:
@@ -233,8 +234,9 @@ class IsolatedMulticastBus(UdpMulticastBus):
                 stamp = seconds + nanoseconds * 1e-9
         try:
             msg = unpack_message(data, replace={"timestamp": stamp}, check=True)
-        except Exception as exc:  # a frame no bus of ours sent: say so, never decode it
-            raise can.CanOperationError(f"udp_multicast: not a python-can frame: {exc}") from exc
+        except Exception:  # a datagram no bus of ours sent: counted and dropped, as a
+            self.foreign_datagrams += 1  # CAN controller drops a frame it cannot decode
+            return None
         return None if msg.is_fd else msg  # classical CAN only, as python-can's fd=False
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:

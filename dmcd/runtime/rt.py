@@ -213,9 +213,10 @@ class Collector:
     A due generation runs only when twice its estimated cost (the last measured, raised at
     once by a costlier run and lowered by a quarter of the difference by a cheaper one)
     plus :data:`GC_MARGIN_NS` fits; otherwise it waits for a cycle with room (counted in
-    ``deferred``; each refusal lowers the estimate by 1/16, so that a run the host
-    preempted cannot keep it from running for good) while a younger due one that fits
-    runs instead. Collecting a generation
+    ``deferred``; each refusal lowers the estimate by 1/16, down to the lower median of
+    its recent costs, so that a run the host preempted cannot keep it from running for
+    good, while one that truly costs more than the time left never overruns) while a
+    younger due one that fits runs instead. Collecting a generation
     collects the younger ones too. Generation 2 frees the cyclic garbage that survives the
     younger collections (after ``gc.freeze`` it holds only what was made since)."""
 
@@ -234,6 +235,7 @@ class Collector:
         self.freed = [0, 0, 0]  # unreachable objects found (cyclic garbage), per generation
         self.deferred = 0  # calls in which a due generation found too little time
         self.recent: tuple[deque[int], ...] = tuple(deque(maxlen=GC_RECENT) for _ in range(3))
+        self.floor_ns = [0, 0, 0]  # the lower median of the recent costs: the decay's floor
         self._clock_ns = clock_ns
         self._summary: dict[str, object] | None = None  # as_dict's, until the next run
 
@@ -249,8 +251,11 @@ class Collector:
             if time_left_ns < 2 * self.cost_ns[gen] + GC_MARGIN_NS:
                 self.deferred += 1
                 # down by 1/16 per refusal: one run the host preempted (a cost far above
-                # its true one) must not keep the generation from ever running again
-                self.cost_ns[gen] -= self.cost_ns[gen] >> 4
+                # its true one) must not keep the generation from ever running again; but
+                # never below its usual cost (the lower median of its recent runs), or a
+                # generation that truly needs more than the spare time would run anyway
+                cost = self.cost_ns[gen]
+                self.cost_ns[gen] = max(cost - (cost >> 4), self.floor_ns[gen])
                 continue
             clock = self._clock_ns
             started = clock()
@@ -262,7 +267,9 @@ class Collector:
             self.max_ns[gen] = max(self.max_ns[gen], took)
             self.collections[gen] += 1
             self.freed[gen] += found
-            self.recent[gen].append(took)
+            recent = self.recent[gen]
+            recent.append(took)
+            self.floor_ns[gen] = sorted(recent)[(len(recent) - 1) // 2]  # rare: ≤ 256 values
             self._summary = None
             for younger in range(gen + 1):
                 due_k[younger] = k + self.every[younger]

@@ -18,6 +18,7 @@ import contextlib
 import math
 import os
 import signal
+import sys
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -29,7 +30,7 @@ from dmcd import logs
 from dmcd.drives import cia402
 from dmcd.errors import PlanningError
 from dmcd.runtime import rt
-from dmcd.runtime.backends import Backend, configure_over_sdo, open_backend
+from dmcd.runtime.backends import Backend, configure_over_sdo, open_backend, start_drives
 from dmcd.runtime.clock import CycleClock, CycleStats, CycleTiming, RealTimeClock
 from dmcd.runtime.recorder import Recorder, resolve_state_dir
 from dmcd.runtime.runner import COLUMNS, Runner
@@ -56,6 +57,8 @@ TELEMETRY_BUDGET_NS = 100_000
 field list is shared by every subscriber that asked for it; subscribers beyond the budget
 stay due and are served first in the next cycle, so many clients lower their rate, never
 the cycle's."""
+GIL_SWITCH_INTERVAL_S = 2e-4
+"""While serving: how long another Python thread may keep the GIL from a waiting cycle."""
 WATCHDOG_MAX_SKIPPED_SHARE = 0.5
 """WATCHDOG=1 is withheld when more than this share of the deadlines since the last one
 were skipped: the cycle no longer keeps its period."""
@@ -124,19 +127,26 @@ class Daemon:
         for sig in (signal.SIGTERM, signal.SIGINT):  # from the start: also during set-up
             signal.signal(sig, self._on_signal)
         log.info("configuring drives", bus=cfg.drives.bus, nodes=list(cfg.drives.node_ids))
-        self.backend: Backend = open_backend(cfg, cfg.daemon.start_position_m)
+        # set up only: the enable (and with it the master's heartbeat) comes last, right
+        # before the first cycle, once the heavy start-up work below is done
+        self.backend: Backend = open_backend(cfg, cfg.daemon.start_position_m,
+                                             enable_drives=False)  # fmt: skip
         try:
             return self._serve()
         finally:
             with contextlib.suppress(Exception):  # the run's last anomaly report
                 self.backend.report()
-            self.backend.close()
-            log.info("drives disabled, NMT stopped")
-            recorder = getattr(self, "recorder", None)
-            if recorder is not None:  # a fault recorded just before the end is kept
-                self._start_due_dump()
-                recorder.drain(5.0)
-                recorder.close()
+            try:
+                self.backend.close()
+                log.info("drives disabled, NMT stopped")
+            except Exception as exc:  # a dead link: the drives' consumers take over
+                log.error("closing the drives failed", error=f"{type(exc).__name__}: {exc}")
+            finally:
+                recorder = getattr(self, "recorder", None)
+                if recorder is not None:  # a fault recorded just before the end is kept
+                    self._start_due_dump()
+                    recorder.drain(5.0)
+                    recorder.close()
 
     def _serve(self) -> int:
         cfg = self.config
@@ -145,11 +155,19 @@ class Daemon:
         report = rt.apply(cfg.daemon.fifo_priority or None, cfg.daemon.lock_memory, True)
         for warning in report.warnings:
             log.warning("real-time set-up", detail=warning)
-        log.info("serving", socket=self.socket_path, rt=report.as_dict())
-        notify.ready("holding")
+        # the log writer and the recorder's I/O thread hold the GIL while they work: a
+        # cycle that wakes then gets it within this, not CPython's default 5 ms
+        switch_s = sys.getswitchinterval()
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         try:
+            # the heartbeat starts here and the cycle follows at once: nothing heavy (the
+            # full collection that freezes the GC holds the GIL for tens of ms) between
+            start_drives(self.backend, cfg)
+            log.info("serving", socket=self.socket_path, rt=report.as_dict())
+            notify.ready("holding")
             self._cycle_forever(notify)
         finally:
+            sys.setswitchinterval(switch_s)
             self.server.close()
             rt.thaw_gc()
             if not self.exit_stop_planned:
