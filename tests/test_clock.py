@@ -580,7 +580,7 @@ def test_freeze_gc_then_thaw() -> None:
         assert not gc.isenabled()
         assert gc.get_freeze_count() > 0
         _ = [[i] for i in range(100)]
-        rt.collect_young()
+        gc.collect(0)  # as the daemon's Collector does between cycles
         assert gc.get_count()[0] == 0
     finally:
         rt.thaw_gc()

@@ -185,15 +185,6 @@ def freeze_gc() -> None:
     gc.disable()
 
 
-def collect_young() -> None:
-    """Collect the youngest generation only (short: objects made since the last one).
-
-    Cyclic garbage that survives it moves to the older generations: :class:`Collector`
-    collects those too, in the time left between cycles.
-    """
-    gc.collect(0)
-
-
 GC_EVERY_S = (0.1, 5.0, 30.0)
 """How often each generation (0, 1, 2) is collected by :class:`Collector`, at most. The
 young one often: its cost is per object in it, and each cycle adds one (its telemetry
