@@ -36,12 +36,13 @@ NowNs = Callable[[], int]
 SleepUntilNs = Callable[[int], None]
 
 
-def default_sleeper() -> SleepUntilNs:
-    """The cycle's own: ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)``, else
-    ``time.sleep`` on what remains (``dmcd.runtime.clock``)."""
-    from dmcd.runtime.clock import clock_nanosleep_sleeper, relative_sleeper
+def _relative(now_ns: NowNs) -> SleepUntilNs:
+    def sleep_until(deadline_ns: int) -> None:
+        remaining = deadline_ns - now_ns()
+        if remaining > 0:
+            time.sleep(remaining / 1e9)
 
-    return clock_nanosleep_sleeper() or relative_sleeper(time.monotonic_ns)
+    return sleep_until
 
 
 class Pacer:
@@ -52,7 +53,9 @@ class Pacer:
     ) -> None:
         self.period_ns = round(period_s * 1e9)
         self.now_ns = now_ns
-        self.sleep = sleep if sleep is not None or now_ns is None else default_sleeper()
+        # the caller's sleeper (the runtime's clock_nanosleep); time.sleep on what remains
+        # by default: the drives layer knows no clock of the runtime's
+        self.sleep = sleep if sleep is not None or now_ns is None else _relative(now_ns)
         self.next_ns = 0 if now_ns is None else now_ns()
 
     def wait(self) -> None:

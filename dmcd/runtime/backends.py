@@ -27,6 +27,7 @@ from dmcd.drives.epos3 import POLARITY_REVERSED, DriveSetupError, Epos3Setup, co
 from dmcd.drives.interface import DrivePair
 from dmcd.drives.startup import Pacer, StartupKeeper
 from dmcd.plant import Cart
+from dmcd.runtime.clock import clock_nanosleep_sleeper, relative_sleeper
 from dmcd.schema import Config
 from dmcd.sim import SimDriveConfig, SimulatedCart
 
@@ -303,7 +304,8 @@ def start_drives(backend: Backend, config: Config) -> Pacer | None:
     if backend.sim is not None:
         enable(drives, d.enable_timeout_cycles, config.period_s)  # lockstep: not paced
         return None
-    pacer = Pacer(config.period_s, time.monotonic_ns)
+    sleeper = clock_nanosleep_sleeper() or relative_sleeper(time.monotonic_ns)
+    pacer = Pacer(config.period_s, time.monotonic_ns, sleeper)  # the cycle's own sleep
     enable(drives, d.enable_timeout_cycles, config.period_s, pacer)
     return pacer
 
