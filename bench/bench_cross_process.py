@@ -32,7 +32,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -46,6 +45,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # run from a checkout too
 
+from bench_realtime import rpc  # noqa: E402 - bench/ is the script's own directory
+
 from tests.netns import GROUP, private_netns  # noqa: E402 - after the path
 
 MASTER_SETTINGS = (
@@ -58,19 +59,6 @@ MASTER_SETTINGS = (
 
 def progress(message: str) -> None:
     print(f"bench_cross_process: {message}", file=sys.stderr, flush=True)
-
-
-def rpc(path: Path, method: str, **params: Any) -> dict[str, Any]:
-    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-        s.settimeout(10.0)
-        s.connect(str(path))
-        s.sendall(json.dumps({"jsonrpc": "2.0", "id": 1, "method": method,
-                              "params": params}).encode() + b"\n")  # fmt: skip
-        f = s.makefile("rb")
-        while True:
-            doc = json.loads(f.readline())
-            if doc.get("id") == 1:
-                return doc  # type: ignore[no-any-return]
 
 
 def worker(args: argparse.Namespace) -> int:

@@ -38,7 +38,7 @@ from typing import Any
 import pytest
 
 from tests.netns import GROUP, NetNs, netns  # noqa: F401 - netns is a fixture
-from tests.test_daemon import Rpc
+from tests.test_daemon import Rpc, wait_for_socket
 
 TOLERANCE_M = 3e-6
 HEARTBEAT_MS = 20  # drives.master_heartbeat_ms
@@ -119,11 +119,7 @@ def start_daemon(ns: NetNs, tmp: Path) -> tuple[subprocess.Popen[bytes], Path, P
             stdout=subprocess.DEVNULL, stderr=stderr, env=env(),
         )  # fmt: skip
     try:
-        deadline = time.monotonic() + 30.0
-        while not path.exists():
-            assert proc.poll() is None, f"dmcd run ended: {err.read_text()[-3000:]}"
-            assert time.monotonic() < deadline, "dmcd run did not open its socket in 30 s"
-            time.sleep(0.05)
+        wait_for_socket(proc, path, err)
     except BaseException:
         reap(proc)
         raise

@@ -70,16 +70,26 @@ def daemon(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], Path]]:
             stdout=subprocess.DEVNULL, stderr=err, env=env,
         )  # fmt: skip
     try:
-        deadline = time.monotonic() + 30.0
-        while not path.exists():
-            assert proc.poll() is None, stderr_of(path)
-            assert time.monotonic() < deadline, "the daemon did not open its socket in 30 s"
-            time.sleep(0.05)
+        wait_for_socket(proc, path, tmp_path / "stderr")
         yield proc, path
     finally:
         if proc.poll() is None:
             proc.kill()
         proc.wait(timeout=10)
+
+
+def wait_for_socket(
+    proc: subprocess.Popen[Any], path: Path, log: Path | None = None, timeout_s: float = 30.0
+) -> None:
+    """Until the daemon ``proc`` has opened its socket ``path``, at most ``timeout_s``; if
+    it ended first, the end of its stderr file ``log`` says why."""
+    deadline = time.monotonic() + timeout_s
+    while not path.exists():
+        if proc.poll() is not None:
+            said = log.read_text(errors="replace")[-3000:] if log is not None else ""
+            raise AssertionError(f"dmcd run exited ({proc.returncode}) at start: {said}")
+        assert time.monotonic() < deadline, f"the daemon did not open its socket in {timeout_s} s"
+        time.sleep(0.05)
 
 
 def stderr_of(path: Path) -> str:

@@ -17,7 +17,7 @@ import subprocess
 import sys
 import textwrap
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -29,19 +29,11 @@ import dmcd.server.daemon as daemon_module
 from dmcd.drives import cia402
 from dmcd.errors import PlanningError
 from dmcd.server.protocol import RpcError
-from tests.test_daemon import Rpc
+from tests import test_faults
+from tests.test_daemon import Rpc, wait_for_socket
 from tests.test_faults import Harness, moving, recover
 
-
-@pytest.fixture
-def harness(tmp_path: Path) -> Iterator[Harness]:
-    h = Harness(tmp_path, [])
-    try:
-        h.cycles(300)  # enabled and holding
-        assert h.status()["state"] == "holding"
-        yield h
-    finally:
-        h.close()
+harness = test_faults.harness  # the same fixture: enabled and holding after 300 cycles
 
 
 class Switch:
@@ -80,6 +72,13 @@ def torque_off_and_disabled(h: Harness) -> None:
     assert all(d.state != cia402.State.OPERATION_ENABLED for d in h.sim.drives)
 
 
+def off_recorded_and_recovered(h: Harness) -> None:
+    """Torque off and drives disabled, a flight recording of it, and ``reset`` recovers."""
+    torque_off_and_disabled(h)
+    h.recording("internal error")
+    recover(h)
+
+
 def test_recv_raising_while_the_link_is_down_mid_move(harness: Harness) -> None:
     h = harness
     moving(h)
@@ -95,9 +94,7 @@ def test_recv_raising_while_the_link_is_down_mid_move(harness: Harness) -> None:
     assert h.daemon.runner.k == k0 + 200  # the failed cycles still count
     assert h.status()["internal_errors"] == 200
     recv.on = False  # the link is back
-    torque_off_and_disabled(h)
-    h.recording("internal error")
-    recover(h)
+    off_recorded_and_recovered(h)
 
 
 def test_send_raising_something_else_than_a_can_error_mid_move(harness: Harness) -> None:
@@ -111,9 +108,7 @@ def test_send_raising_something_else_than_a_can_error_mid_move(harness: Harness)
     assert send.raised >= 20
     internal(h, "RuntimeError: the driver's own bug")
     send.on = False  # the drives can be reached again: zero torque, disabled
-    torque_off_and_disabled(h)
-    h.recording("internal error")
-    recover(h)
+    off_recorded_and_recovered(h)
 
 
 def test_send_raising_once_after_the_sync_mid_move(harness: Harness) -> None:
@@ -134,9 +129,7 @@ def test_send_raising_once_after_the_sync_mid_move(harness: Harness) -> None:
     raw.send = send_failing_once  # type: ignore[method-assign]
     h.cycles(1)
     internal(h, "ValueError: a bad frame")
-    torque_off_and_disabled(h)
-    h.recording("internal error")
-    recover(h)
+    off_recorded_and_recovered(h)
 
 
 def test_the_core_raising_mid_move(harness: Harness) -> None:
@@ -241,11 +234,7 @@ def test_over_the_socket_the_daemon_answers_logs_the_traceback_and_recovers(
     )  # fmt: skip
     rpc: Rpc | None = None
     try:
-        deadline = time.monotonic() + 30.0
-        while not path.exists():
-            assert proc.poll() is None, (tmp_path / "stderr").read_text()
-            assert time.monotonic() < deadline, "the daemon did not open its socket in 30 s"
-            time.sleep(0.05)
+        wait_for_socket(proc, path, tmp_path / "stderr")
         rpc = Rpc(path, timeout_s=20.0)
         hold = rpc.call("status")["result"]["target"]
         sine = {"amplitude": 0.002, "frequency": 0.5, "phase": -1.5707963267948966,

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 from dmcd import logs
-from tests.test_daemon import Rpc
+from tests.test_daemon import Rpc, wait_for_socket
 
 
 def test_put_never_blocks_on_a_stream_nobody_reads() -> None:
@@ -111,11 +111,7 @@ def test_the_daemon_keeps_its_cycle_while_nobody_reads_its_stderr(tmp_path: Path
     os.close(write_end)
     rpc: Rpc | None = None
     try:
-        deadline = time.monotonic() + 30.0
-        while not path.exists():
-            assert proc.poll() is None, "the daemon exited at start"
-            assert time.monotonic() < deadline, "the daemon did not open its socket in 30 s"
-            time.sleep(0.05)
+        wait_for_socket(proc, path)
         rpc = Rpc(path, timeout_s=5.0)  # a cycle stalled on stderr would not answer
         first = rpc.call("status")["result"]
         started = time.monotonic()

@@ -44,6 +44,7 @@ from dmcd.server import protocol
 from dmcd.server import socket_server as ss
 from dmcd.server.protocol import LineBuffer, LineTooLong, Request, RpcError
 from dmcd.server.socket_server import DEFERRED, Client, SocketServer
+from tests.test_daemon import wait_for_socket
 
 TOLERANCE_M = 3e-6  # simulation.settle_tolerance_m: "holds its position" (the true one)
 NOISE_M = 10e-6  # the measured position dithers a few encoder counts (0.77 µm) around it
@@ -177,12 +178,7 @@ def running_daemon(tmp: Path) -> Iterator[Daemon]:
     with log.open("wb") as stderr:
         proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=stderr, env=env)
     try:
-        deadline = time.monotonic() + 30.0
-        while not path.exists():
-            if proc.poll() is not None:
-                raise AssertionError(f"dmcd run exited: {log.read_text()[-3000:]}")
-            assert time.monotonic() < deadline, "the daemon did not open its socket in 30 s"
-            time.sleep(0.05)
+        wait_for_socket(proc, path, log)
         daemon = Daemon(proc, path)
         time.sleep(0.5)  # past the start-up transient
         daemon.start = daemon.status()

@@ -25,6 +25,7 @@ from typing import Any
 
 import pytest
 
+from tests.test_daemon import wait_for_socket
 from tests.test_socket_abuse import call
 
 FAST = ["move.vmax=0.2", "move.amax=2", "move.jmax=50", "move.smax=2000"]
@@ -56,11 +57,7 @@ def daemon(tmp: Path, overrides: list[str]) -> Iterator[tuple[subprocess.Popen[b
     log = (tmp / "daemon.log").open("wb")
     proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=log, env=env)
     try:
-        deadline = time.monotonic() + 30.0
-        while not path.exists():
-            assert proc.poll() is None, (tmp / "daemon.log").read_text()
-            assert time.monotonic() < deadline, "the daemon did not open its socket in 30 s"
-            time.sleep(0.05)
+        wait_for_socket(proc, path, tmp / "daemon.log")
         yield proc, path
     finally:
         if proc.poll() is None:

@@ -134,6 +134,15 @@ def _cell(value: object) -> str:
         return ""
 
 
+def _create(dump: _Dump) -> None:
+    """The hidden temp file, created exclusively, with the recording's header in it."""
+    dump.doing = "creating"
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC
+    dump.fd = os.open(dump.tmp, flags, FILE_MODE)
+    dump.doing = "writing"
+    _write_all(dump.fd, dump.header)
+
+
 def _write_all(fd: int, data: bytes) -> None:
     view = memoryview(data)
     while view:
@@ -226,11 +235,7 @@ class _IoThread:
     @staticmethod
     def _do(job: int, dump: _Dump, data: bytes) -> None:
         if job == _CREATE:
-            dump.doing = "creating"
-            flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC
-            dump.fd = os.open(dump.tmp, flags, FILE_MODE)
-            dump.doing = "writing"
-            _write_all(dump.fd, dump.header)
+            _create(dump)
         elif job == _APPEND:
             _write_all(dump.fd, data)
         elif job == _CLOSE:
@@ -514,11 +519,7 @@ class Recorder:
                 dump.nbytes = len(dump.header)
                 dump.phase = _WRITE
             elif phase == _OPEN:
-                dump.doing = "creating"
-                flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC
-                dump.fd = os.open(dump.tmp, flags, FILE_MODE)
-                dump.doing = "writing"
-                _write_all(dump.fd, dump.header)
+                _create(dump)
                 dump.nbytes = len(dump.header)
                 dump.phase = _WRITE
             elif phase == _SYNC:
