@@ -1,5 +1,6 @@
 """Trajectory planning: time-optimal snap-limited moves and reference functions."""
 
+from dmcd.trajectory.from_state import plan_from_state
 from dmcd.trajectory.limits import Limits
 from dmcd.trajectory.planner import PROFILES, plan
 from dmcd.trajectory.reference import FUNCTIONS, SIGNALS, Reference, make_reference
@@ -17,5 +18,6 @@ __all__ = [
     "Trajectory",
     "make_reference",
     "plan",
+    "plan_from_state",
     "plan_stop",
 ]
