@@ -360,3 +360,50 @@ def test_the_real_cart_keeps_the_strict_overrun_limit() -> None:
     cart = load_yaml(Config, Path(__file__).resolve().parent.parent / "config" / "cart.yaml")
     assert (cart.supervisor.overrun_skipped, cart.supervisor.overrun_window_cycles) == (100, 1000)
     assert math.isfinite(cart.period_s)
+
+
+# -- settled after a stall near the end of a move --------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("target", "skipped", "before_end_ms"), [(0.1, 7, 259), (0.1, 20, 282), (0.02, 20, 351)]
+)
+def test_settled_after_a_stall_near_the_end_of_a_move_is_the_cart_within_3_um(
+    tmp_path: Path, target: float, skipped: int, before_end_ms: int
+) -> None:
+    """A stall a quarter of a second before a move ends can leave the cart stuck by static
+    friction a few µm off, held by a force of about 5 N: the motors then lead it by the
+    gear deflection F/2k, 2.5 µm. Judged on the motors' position (before the fix), these
+    three were "settled" with the cart 4.4, 4.0 and 4.5 µm off (test_daemon's 4.14 µm on
+    a loaded host). Judged on the cart's (the encoders less the deflection, within the
+    tolerance less half a count), ``wait settled`` answers with the cart within 3 µm."""
+    h = Stalling(tmp_path, [])
+    try:
+        h.cycles(300)
+        h.call("move", position=target)
+        h.cycles(1)
+        d, loop, cart = h.daemon, h.daemon.loop, h.sim.cart
+        window = d.config.daemon.settle_window_s
+        while (h.clock.k + 1) * PERIOD_S < loop.ref_end_s - before_end_ms / 1000:
+            h.cycles(1)
+        h.clock.skip_next(skipped)
+        h.cycles(1)
+        deflection = 0.0
+        for _ in range(5000):  # what ``wait until=settled`` answers on (``_check_waiters``)
+            h.cycles(1)
+            if not d.moving:
+                deflection = max(deflection, abs(loop.x_meas - cart.x_m))
+            if d.settled_since is not None and d.t_s - d.settled_since >= window:
+                break
+        status = h.status()
+        print(f"\nSETTLED {target} m after {skipped} skipped {before_end_ms} ms before the "
+              f"end: {status['t'] - loop.ref_end_s:.3f} s after it, the cart "
+              f"{(cart.x_m - target) * 1e6:+.2f} µm, reported "
+              f"{(status['position'] - target) * 1e6:+.2f} µm, the motors up to "
+              f"{deflection * 1e6:.2f} µm off the cart")  # fmt: skip
+        assert status["settled"] and status["fault"] is None and not d.moving, status
+        assert abs(cart.x_m - target) <= 3e-6
+        assert abs(status["position"] - target) <= 3e-6
+        assert deflection > 2e-6  # what fooled the motors' reading
+    finally:
+        h.close()

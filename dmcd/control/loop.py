@@ -134,6 +134,10 @@ class ControlLoop:
         self.has_target = False
         # the cycle's values, for telemetry
         self.x_meas = self.x_hat = self.v_hat = self.a_hat = 0.0
+        # the cart itself as the controller sees it: x_meas less the gear deflection F/2k
+        # (the motors lead the cart by it; 2-3 µm under the force that holds the cart
+        # against static friction); what the position error and ``settled`` are made of
+        self.x_cart = 0.0
         self.x_ref = self.v_ref = self.a_ref = 0.0
         self.force_n = self.u_nm = self.tau_a_nm = self.tau_b_nm = self.preload_nm = 0.0
         self.initialised = False
@@ -152,12 +156,14 @@ class ControlLoop:
         observer, PIDs, split and histories rebuilt; the coordinate (``offset_m``) kept.
         The next step re-initialises the observer and holds where the cart is."""
         offset, x, x_hat, declared = self.offset_m, self.x_meas, self.x_hat, self.declared_m
+        x_cart = self.x_cart
         split, observer = self._configs
         self.__init__(  # type: ignore[misc]
             self.config, split, observer, self.mech, self.period_s, self.torque_delay_cycles
         )
         self.offset_m = offset
         self.x_meas, self.x_hat = x, x_hat  # the last measurement stays what it was
+        self.x_cart = x_cart
         self.declared_m = declared
 
     def declare(self, x_m: float) -> None:
@@ -248,7 +254,9 @@ class ControlLoop:
         settling = t_s >= self.ref_end_s
         lim = self.limit_n
         # the gear contacts deflect under the cart's force: the motors lead the cart by F/2k
-        e_pos = x_ref - (x - deflection * self.force_n)
+        x_cart = x - deflection * self.force_n
+        self.x_cart = x_cart
+        e_pos = x_ref - x_cart
         if self.scheme == "ffpid":
             offset = self.ff.force_n(v_ref, a_ref)
             force = offset + self.ffpid.force_n(e_pos, v_ref - v_hat, a_ref - a_hat, offset, lim)
@@ -274,6 +282,16 @@ class ControlLoop:
         dt_s = periods * self.period_s
         for pid in self._pids:
             pid.dt_s = dt_s if periods != 1 else pid.period_s
+
+    @property
+    def position_quantum_m(self) -> float:
+        """How far the true position may be from the measured one by rounding alone: half
+        a count (the mean of two encoders, each read at the centre of its count), or half
+        the linear scale's resolution when the position comes from it (the larger of the
+        two: without a reading the encoders stand in)."""
+        if self.use_scale:
+            return max(self.half_mpc, self.half_scale)
+        return self.half_mpc
 
     @property
     def inner_pid(self) -> Pid:

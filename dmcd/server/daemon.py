@@ -28,7 +28,7 @@ import structlog
 
 from dmcd import logs
 from dmcd.drives import cia402
-from dmcd.errors import PlanningError
+from dmcd.errors import ConfigError, PlanningError
 from dmcd.runtime import rt
 from dmcd.runtime.backends import Backend, configure_over_sdo, open_backend, start_drives
 from dmcd.runtime.clock import CycleClock, CycleStats, CycleTiming, RealTimeClock
@@ -85,8 +85,6 @@ class Daemon:
 
     def __init__(self, config: Config, socket_path: str | None = None) -> None:
         if config.drives.bus == "direct":
-            from dmcd.errors import ConfigError
-
             raise ConfigError("dmcd run needs drives on a CAN bus: drives.bus is direct")
         self.config = config
         self.period = config.period_s
@@ -181,6 +179,16 @@ class Daemon:
         assert self.backend.bus is not None
         self.bus = self.backend.bus
         self.loop = build_loop(cfg)
+        # settled: the cart (not the motors: they lead it by the gear deflection) within
+        # the tolerance however its counts round, so within it in truth too
+        tol = cfg.simulation.settle_tolerance_m
+        quantum = self.loop.position_quantum_m
+        if tol <= quantum:
+            raise ConfigError(
+                f"simulation.settle_tolerance_m must be more than half a count of the position "
+                f"({quantum:.3g} m), got {tol!r}"
+            )
+        self.settle_band_m = tol - quantum
         cart = self.backend.cart
         truth = None
         if cart is not None:  # the simulated plant's truth for telemetry and status
@@ -288,8 +296,7 @@ class Daemon:
         loop = self.loop
         if self.moving or not loop.has_target:
             return False
-        tol = self.config.simulation.settle_tolerance_m
-        return abs(loop.x_meas - loop.target_m) <= tol and abs(loop.v_hat) < 1e-3
+        return abs(loop.x_cart - loop.target_m) <= self.settle_band_m and abs(loop.v_hat) < 1e-3
 
     def _after_cycle(self, t: float) -> None:
         runner = self.runner
@@ -796,14 +803,15 @@ class Daemon:
         status: dict[str, Any] = _finite({
             "state": self.state,
             "t": self.t_s,
-            "position": loop.x_meas,
+            "position": loop.x_cart,  # the cart's: the encoders' less the gear deflection
             "velocity": loop.v_hat,
             "reference": loop.x_ref,
             "target": loop.target_m if loop.has_target else None,
             "moving": self.moving,
             "motion": self.motion,
             "stop_reason": self.stop_reason,
-            "settled": self.settled_since is not None,
+            # not while moving: a move just accepted ends the settling of the hold before
+            "settled": self.settled_since is not None and not self.moving,
             "homed": self._homed(),
             "fault": self._fault(),
             "fault_detail": self.runner.report.as_dict() if self.runner.report else None,
