@@ -188,6 +188,27 @@ def test_a_wake_up_periods_late_runs_the_last_deadline_passed() -> None:
     assert (fourth.k, fourth.skipped, fourth.jitter_ns) == (44, 0, T_NS - 1)
 
 
+def test_behind_says_when_the_cycle_is_a_period_past_its_deadline() -> None:
+    """Stopped after its wake-up (a SIGSTOP between the sleep and the SYNC): the cycle
+    runs on with its k, and ``behind`` says so once a whole period has passed since its
+    deadline (``CanopenDrives.sync_late``: that SYNC's counts are not at k·T)."""
+    fake = FakeTime()
+    clock = fake_clock(fake)
+    assert not clock.behind()  # not started
+    clock.start()
+    fake.compute(5 * T_NS)
+    assert not clock.behind()  # started, no cycle yet (the start-up hold cycles)
+    timing = clock.wait_next()  # overran: the first deadline still ahead, slept to
+    assert (timing.k, timing.jitter_ns) == (5, 0) and not clock.behind()
+    fake.compute(T_NS - 1)
+    assert not clock.behind()
+    fake.compute(1)
+    assert clock.behind()
+    fake.compute(40 * T_NS)  # the 40 ms stall of test_cross_process
+    assert clock.behind()
+    assert clock.wait_next().k == 47 and not clock.behind()  # the next cycle is on time
+
+
 def test_start_puts_cycle_0_one_period_ahead_and_is_required() -> None:
     fake = FakeTime()
     clock = fake_clock(fake)

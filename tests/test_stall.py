@@ -18,14 +18,17 @@ from pathlib import Path
 import can
 import pytest
 
+from dmcd.config import apply_overrides
 from dmcd.control.loop import ControlLoop
 from dmcd.control.observer import Observer, ObserverConfig
 from dmcd.control.pid import Pid
 from dmcd.drives.direct import DirectDrives
 from dmcd.plant import CartParams
-from dmcd.runtime.clock import SkippingClock
+from dmcd.runtime.backends import open_backend
+from dmcd.runtime.clock import RealTimeClock, SkippingClock
 from dmcd.runtime.simulate import build_loop
 from dmcd.schema import Config
+from dmcd.server.daemon import Daemon
 from dmcd.sim.cart import WALL_CLOCK
 from tests.test_faults import Harness, faulted, recover
 from tests.test_sim_drive import MASTER_ID, PERIOD_S, RPDO1, X0_M, RawMaster, _emcy_codes, _state
@@ -360,6 +363,120 @@ def test_the_real_cart_keeps_the_strict_overrun_limit() -> None:
     cart = load_yaml(Config, Path(__file__).resolve().parent.parent / "config" / "cart.yaml")
     assert (cart.supervisor.overrun_skipped, cart.supervisor.overrun_window_cycles) == (100, 1000)
     assert math.isfinite(cart.period_s)
+
+
+# -- drives on a clock of their own: where in the cycle the master stalls ------------------
+
+
+class Host:
+    """The host of ``dmcd run`` with its drives in another process (``dmcd sim-drives``),
+    in simulated time: one clock that the master's CLOCK_MONOTONIC, its sleeps and the
+    drives' clock all read. Each wake-up is ``WAKE_NS`` late; a stall of the master
+    (SIGSTOP ... SIGCONT) is put on cue at one of three places in its cycle."""
+
+    WAKE_NS = 50_000
+
+    def __init__(self) -> None:
+        self.ns = 1_000 * 1_000_000_000  # any origin: only differences count
+        self.stall_at: str | None = None  # where the next stall lands
+        self.stall_ns = 0
+
+    def now_ns(self) -> int:
+        return self.ns
+
+    def wall_s(self) -> float:
+        """The drives' clock (the kernel's receive stamp of each SYNC in ``sim-drives``)."""
+        return self.ns / 1e9
+
+    def stall(self, where: str) -> None:
+        if self.stall_at == where:
+            self.stall_at = None
+            self.ns += self.stall_ns
+
+    def sleep_until(self, deadline_ns: int) -> None:
+        self.ns = max(self.ns, deadline_ns) + self.WAKE_NS
+        self.stall("in the sleep")
+
+
+class OwnClockDrives(Harness):
+    """The lockstep daemon of test_faults on a real-time clock read from ``Host``, its
+    drives advancing by the host's time, as drives in a process of their own do."""
+
+    def __init__(self, tmp_path: Path) -> None:
+        self.state_dir = tmp_path / "state"
+        config = apply_overrides(
+            Config(), ["daemon.fifo_priority=0", f"daemon.state_dir={self.state_dir}"]
+        )
+        self.daemon = Daemon(config, str(tmp_path / "dmcd.sock"))
+        self.daemon.backend = open_backend(config, 0.05)
+        self.host = host = Host()
+        self.clock = RealTimeClock(config.period_s, host.sleep_until, host.now_ns)  # type: ignore[assignment]
+        self.daemon.build(self.clock)
+        self.clock.start()
+        assert self.daemon.backend.sim is not None
+        self.sim = self.daemon.backend.sim
+        self.sim.use_time_source(host.wall_s)
+        self.next_id = 0
+        drives = self.daemon.bus
+        between, pump = drives.between, drives.pump
+        assert between is not None and pump is not None
+
+        def before_sync() -> None:  # woken, the last cycle's frames read: the SYNC is next
+            between()
+            host.stall("before the SYNC")
+
+        def after_sync() -> None:  # the drives answered the SYNC: the torques are next
+            pump()
+            host.stall("after the SYNC")
+
+        drives.between, drives.pump = before_sync, after_sync
+
+
+@pytest.mark.parametrize("where", ["in the sleep", "before the SYNC", "after the SYNC"])
+def test_a_master_stopped_anywhere_in_its_cycle_keeps_the_drives_own_clock_right(
+    tmp_path: Path, where: str
+) -> None:
+    """Five stalls of 40 ms mid-move, as ``test_cross_process`` makes with SIGSTOP, each
+    landing ``where`` in the master's cycle; the drives' time is the host's. Stopped
+    between its wake-up and the SYNC, the master sends that SYNC 40 ms late: the drives
+    latch the counts of 40 ms later than the cycle's t = k·T. Taken as the measurement
+    at t (before the fix), a 1 mm error and a gap the observer saw as standing still
+    ran the cart away: a following-error fault, as 3 of 30 cross-process runs on a
+    loaded host. Now that SYNC's counts are not used (``late_sync``), the next cycle's
+    measure the gap: no fault, the cart settles within 3 µm."""
+    h = OwnClockDrives(tmp_path)
+    try:
+        h.cycles(300)
+        assert h.status()["state"] == "holding"
+        h.call("move", position=0.0)
+        h.cycles(1)
+        loop, cart = h.daemon.loop, h.sim.cart
+        t_move = loop.ref_t0_s
+        peak = 0.0
+        for stall in range(5):  # 0.8 s into the move, then every 0.6 s (the last at 3.2 s)
+            while h.daemon.t_s + PERIOD_S < t_move + 0.8 + 0.6 * stall:
+                h.cycles(1)
+                peak = max(peak, abs(loop.x_ref - loop.x_meas))
+            h.host.stall_at, h.host.stall_ns = where, 40_000_000
+            h.cycles(1)
+            assert h.host.stall_at is None  # it stalled there
+            assert cart.v_m_s < -1e-3  # mid-move
+        assert h.status()["state"] == "moving"
+        while h.daemon.t_s < loop.ref_end_s + 1.0:
+            h.cycles(1)
+            peak = max(peak, abs(loop.x_ref - loop.x_meas))
+        status = h.status()
+        late = status["bus_anomalies"].get("late_sync", 0)
+        print(f"\nSTALLED {where}: peak following error {peak * 1e6:.1f} µm, settled "
+              f"{abs(cart.x_m) * 1e6:.2f} µm, late SYNCs {late}, skipped "
+              f"{status['cycle']['skipped']}")  # fmt: skip
+        assert status["fault"] is None and status["settled"], status
+        assert status["cycle"]["skipped"] >= 5 * 39
+        assert late == (5 if where == "before the SYNC" else 0)
+        assert peak < 0.25e-3  # lockstep stalls of 60 periods: 75 µm
+        assert abs(cart.x_m) <= 3e-6
+    finally:
+        h.close()
 
 
 # -- settled after a stall near the end of a move --------------------------------------------

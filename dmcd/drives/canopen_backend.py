@@ -21,6 +21,13 @@ state (``dmcd.drives.cia402``).
 In lockstep, ``pump`` (the simulated drives' frame processing) runs right after the SYNC
 in the same thread, so a run is bit-for-bit repeatable; on a real bus ``rx_timeout_s``
 bounds the wait for the TPDOs.
+
+The drives latch their encoders when the SYNC reaches them, and the core takes that as
+the position at the cycle's time k·T. A SYNC that left a period or more after its
+deadline (the process stopped or descheduled between its wake-up and the send: a
+SIGSTOP, a host stall) latched the cart where it had rolled to meanwhile, tens of periods
+later than k·T: its feedback is counted ``late_sync`` and not used (``sync_late``, the
+daemon's clock), and the next cycle's counts, on time, cover the whole gap.
 """
 
 from __future__ import annotations
@@ -115,6 +122,9 @@ class CanopenDrives:
         self.period_s = period_s
         self.pump = pump
         self.between = between  # lockstep: simulated drives act between two cycles
+        # True when the cycle is a period or more past its deadline (the daemon's clock:
+        # ``RealTimeClock.behind``); None: never (a lockstep clock)
+        self.sync_late: Callable[[], bool] | None = None
         self.listener = listener
         self.rx_timeout_s = rx_timeout_s
         # a drive's heartbeat is lost after this many cycles without one (0: not checked)
@@ -244,6 +254,10 @@ class CanopenDrives:
         if a.tpdo_seen or b.tpdo_seen:
             self.anomalies["late_tpdo"] += a.tpdo_seen + b.tpdo_seen
         self._send(self.sync_msg)
+        # sent a period or more after the deadline (the process stopped between its wake-up
+        # and here, or in the send): the drives latch the encoders where the cart is now,
+        # not at t_s. Not this cycle's measurement: the next cycle's covers the whole gap
+        late = self.sync_late is not None and self.sync_late()
         if self.cycle % self.heartbeat_every == 0:
             self._send(self.heartbeat_msg)
         self.cycle += 1
@@ -261,6 +275,9 @@ class CanopenDrives:
         while (msg := recv(0.0)) is not None:  # whatever else is already there
             self._receive(msg)
         ok = a.tpdo_seen and b.tpdo_seen
+        if late:
+            self.anomalies["late_sync"] += 1
+            ok = False
         limit = self.heartbeat_timeout_cycles
         if limit and self.fault is None:
             for d in self.drives:

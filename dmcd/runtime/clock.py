@@ -316,6 +316,17 @@ class RealTimeClock:
         self._k = k
         return CycleTiming(k, deadline, start, start - deadline, skipped)
 
+    def behind(self) -> bool:
+        """Is now a period or more past the deadline of the cycle last returned? (False
+        before the first.) The process was stopped or descheduled after its wake-up: a
+        SYNC sent now latches the drives' encoders that long after ``k·T``, the time the
+        core is given for the cycle (``CanopenDrives.sync_late``)."""
+        t0 = self._t0_ns
+        k = self._k
+        if t0 is None or k < 0:
+            return False
+        return self._now() - (t0 + k * self._period_ns) >= self._period_ns
+
     def time_s(self, k: int) -> float:
         """``k·T`` in s since cycle 0's deadline: the time the core is given for cycle ``k``."""
         return k * self._period_s

@@ -178,6 +178,9 @@ class Daemon:
         cfg = self.config
         assert self.backend.bus is not None
         self.bus = self.backend.bus
+        # a SYNC that leaves a period or more after its deadline is not the cycle's
+        # measurement (the drives latch where the cart is by then): the clock says when
+        self.bus.sync_late = clock.behind if isinstance(clock, RealTimeClock) else None
         self.loop = build_loop(cfg)
         # settled: the cart (not the motors: they lead it by the gear deflection) within
         # the tolerance however its counts round, so within it in truth too
