@@ -1,37 +1,447 @@
 """Planning from a moving state: (x0, v0, a0, j0) to rest at x1 within the four bounds.
 
-INTERIM implementation (the API is final, the profile is not): the planned stop from
-the state, then the time-optimal rest-to-rest move to the target. Feasible and
-continuous, but not time-optimal; it is replaced by the time-optimal planner.
+The acceleration obeys ``a'' = s`` with ``|a'| <= ĵ``, ``|s| <= d̂``, ``|a| <= â``, and
+every extremum of a has ``j = 0``. The families planned (docs/model.md §3), in the frame
+where the target lies ahead of the planned stop:
+
+* free: ``(a0, j0) -> (c1, 0)`` in minimum time, a hold at c1 when ``|c1| = â``, then the
+  velocity-level stop of :mod:`dmcd.trajectory.stop` from there (a second level c2 fixed
+  by "v ends at 0"); c1 is fixed by "x ends at x1": one bracketed 1-D root;
+* cruise: the velocity-level move to ``(v̂, 0, 0)``, a cruise, and the rest-to-rest
+  deceleration from v̂ (optimal whenever the cruise exists);
+* touching: as free, but the fall from c1 reaches ``a = 0`` exactly at ``v = v̂`` with a
+  jerk ``-jm`` (a kink), then the stop from ``(v̂, 0, -jm)``;
+* the planned stop followed by the rest-to-rest move (always feasible).
+
+Every candidate is integrated, its bounds checked at its analytic extrema and its end at
+rest on the target checked; the fastest that passes is returned.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
+
 from dmcd.errors import PlanningError
 from dmcd.trajectory.limits import Limits, check_finite
-from dmcd.trajectory.planner import plan
-from dmcd.trajectory.segments import State, Trajectory
-from dmcd.trajectory.stop import plan_stop
+from dmcd.trajectory.planner import END_TOLERANCE, plan
+from dmcd.trajectory.seed_profile import accel_pieces, seed_times
+from dmcd.trajectory.segments import Segment, State, Trajectory, advance
+from dmcd.trajectory.stop import Plan, _root, _stop_pieces, _to_target, plan_stop
 
 PROFILE = "optimal"
+_COMPONENTS = ("x", "v", "a", "j")
+_BOUND_SLACK = 1e-9  # relative slack of the bound check (rounding of the integration)
 
 
 def plan_from_state(state: State, x1: float, limits: Limits) -> Trajectory:
     """The move from ``state = (x, v, a, j)`` (m, m/s, m/s², m/s³) to rest at ``x1`` (m).
 
-    Starts exactly at ``state``; x, v, a and j are continuous; holds ``(x1, 0, 0, 0)`` at
-    and after its end. Raises PlanningError naming the field for bad input.
+    Starts exactly at ``state``; x, v, a and j are continuous (snap jumps); the last
+    polynomial ends at ``x1`` to 1e-9 relative (of max(1, |x1|)) and at rest to 1e-9 of
+    the bounds, and ``(x1, 0, 0, 0)`` is held at and after the end. From rest it is
+    ``plan(x0, x1, limits)``. Guarantees, with ``a_ext = a0 + j0|j0|/(2 smax)``:
+
+    * ``|s| <= smax``; ``|j| <= max(jmax, |j0|)``: a jerk beyond jmax is first brought
+      back at full snap;
+    * ``|a| <= max(amax, |a0|, |a_ext|)``: an acceleration beyond amax is brought back by
+      the minimum-time (a, j) -> (c, 0) with ``|c| <= amax``;
+    * ``|v| <= max(vmax, max |v| over stage 1)`` (stage 1: (a, j) to (0, 0) in minimum
+      time, as for ``plan_stop``); a speed beyond vmax is brought back by the
+      velocity-level minimum-time move to vmax;
+    * so from any state within the bounds whose stage 1 stays within vmax (every state of
+      a planned move, and every state of such a plan), the plan is within all four bounds;
+    * duration: never longer than ``plan_stop`` then ``plan`` to ``x1``.
+
+    Every returned plan has been checked against these bounds at its analytic extrema.
+    Raises PlanningError naming the field for bad input, and when the numbers leave the
+    range where a float plan is exact.
     """
+    if not isinstance(limits, Limits):
+        raise PlanningError(f"limits must be a Limits, got {type(limits).__name__}")
+    try:
+        if len(state) != 4:
+            raise TypeError
+    except TypeError:
+        raise PlanningError(f"state must be (x, v, a, j), got {state!r}") from None
+    x0, v0, a0, j0 = (
+        check_finite(f"state.{n}", c) for n, c in zip(_COMPONENTS, state, strict=True)
+    )
     x1 = check_finite("x1", x1)
-    stop = plan_stop(state, limits)
+    start: State = (x0, v0, a0, j0)
+    if v0 == 0.0 and a0 == 0.0 and j0 == 0.0:
+        return plan(x0, x1, limits)
+    try:
+        fallback = _stop_then_go(start, x1, limits)
+        best = _fastest(start, x1, limits, fallback.duration)
+    except (OverflowError, ZeroDivisionError, ValueError) as exc:
+        raise PlanningError(
+            f"cannot plan from {start!r} to {x1!r} m within {limits}: the numbers leave the "
+            f"range of exact float arithmetic ({exc}); rescale the limits or the state"
+        ) from exc
+    return best if best is not None else fallback
+
+
+def _stop_then_go(start: State, x1: float, limits: Limits) -> Trajectory:
+    """The always-feasible plan: the planned stop, then the rest-to-rest move."""
+    stop = plan_stop(start, limits)
     move = plan(stop.end[0], x1, limits)
-    pieces = [(s.snap, s.duration) for s in stop.segments + move.segments]
-    if not pieces:
-        return Trajectory(PROFILE, (), stop.start, (x1, 0.0, 0.0, 0.0))
-    traj = Trajectory.from_pieces(PROFILE, stop.start, pieces, end=(x1, 0.0, 0.0, 0.0))
-    if not traj.duration > 0.0:
-        raise PlanningError(f"cannot plan from {state!r} to {x1!r}")
-    return traj
+    segs = list(stop.segments)
+    t = stop.duration
+    for seg in move.segments:
+        segs.append(Segment(t, seg.duration, seg.snap, seg.x0, seg.v0, seg.a0, seg.j0))
+        t += seg.duration
+    if not segs:
+        return Trajectory(PROFILE, (), start, (x1, 0.0, 0.0, 0.0))
+    return Trajectory(PROFILE, segs, start, (x1, 0.0, 0.0, 0.0))
+
+
+# -- the families -------------------------------------------------------------------------
+
+
+class _Frame:
+    """The problem in the frame x0 = 0, mirrored so that the target is ahead of the stop."""
+
+    __slots__ = ("a", "amax", "d", "dist", "j", "jmax", "lim", "pre", "smax", "t_hold", "v", "vmax")
+
+    def __init__(self, v: float, a: float, j: float, dist: float, lim: Limits) -> None:
+        self.lim = lim
+        self.vmax, self.amax, self.jmax, self.smax = lim.as_tuple()
+        self.pre: Plan = []
+        self.d = 0.0  # position gained by the jerk correction
+        if abs(j) > self.jmax:
+            # a jerk beyond the bound: back to it at full snap, the fastest any path can
+            dt = (abs(j) - self.jmax) / self.smax
+            snap = -math.copysign(self.smax, j)
+            self.d, v, a, j = advance(0.0, v, a, j, snap, dt)
+            j = math.copysign(self.jmax, j)
+            self.pre.append((snap, dt, (a, j)))
+        self.v, self.a, self.j = v, a, j
+        self.dist = dist
+        self.t_hold = self.vmax / self.amax  # time scale of a hold at ±amax per unit of p
+
+    def level(self, p: float) -> tuple[float, float]:
+        """(c1, hold) for the parameter p: c1 = p within ±amax, beyond it a hold."""
+        if -self.amax <= p <= self.amax:
+            return p, 0.0
+        return math.copysign(self.amax, p), (abs(p) - self.amax) / self.amax * self.t_hold
+
+    def rise(self, p: float) -> tuple[Plan, State]:
+        """The pieces (a, j) -> (c1, 0) [+ hold], and the state after them."""
+        c1, hold = self.level(p)
+        pcs = _to_target(self.a, self.j, c1, self.smax, self.jmax)
+        out: Plan = [(s, dt, None) for s, dt in pcs]
+        if out:
+            s, dt, _k = out[-1]
+            out[-1] = (s, dt, (c1, 0.0))
+        if hold > 0.0:
+            out.append((0.0, hold, (c1, 0.0)))
+        return out, _run_plan(self.d, self.v, self.a, self.j, out)
+
+    def free(self, p: float) -> tuple[Plan, float]:
+        """The free family at p: its pieces (after the jerk correction) and end position."""
+        rise, (x, v, a, j) = self.rise(p)
+        rest = _vstop(v, a, j, self.lim)
+        return rise + rest, _run_plan(x, v, a, j, rest)[0]
+
+    def cruise(self) -> tuple[Plan, float, float] | None:
+        """The velocity-level move to (vmax, 0, 0) and the deceleration; None if no cruise.
+
+        Returns (pieces without the cruise, cruise index, cruise duration).
+        """
+        move = _vstop(self.v - self.vmax, self.a, self.j, self.lim)
+        if move:
+            s, dt, _k = move[-1]
+            move[-1] = (s, dt, (0.0, 0.0))
+        x, v, _a, _j = _run_plan(self.d, self.v, self.a, self.j, move)
+        st = seed_times(math.inf, self.vmax, self.amax, self.jmax, self.smax)
+        dec: Plan = [(-s, dt, None) for s, dt in accel_pieces(self.smax, st.t_d, st.t_j, st.t_a)]
+        x_end = _run_plan(x, v, 0.0, 0.0, dec)[0]
+        if not (v > 0.0 and x_end <= self.dist):
+            return None
+        hold = (self.dist - x_end) / v
+        return move + [(0.0, hold, (0.0, 0.0))] + dec, x_end, hold
+
+    def touch(self, p: float) -> tuple[Plan, float] | None:
+        """The touching family at p: the fall from c1 reaches a = 0 at v = vmax."""
+        rise, (x, v, c1, _j) = self.rise(p)
+        if not c1 > 0.0:
+            return None
+        smax, jmax = self.smax, self.jmax
+        jm_hi = min(jmax, math.sqrt(2.0 * smax * c1))
+
+        def fall(jm: float) -> list[tuple[float, float]]:
+            jsw2 = smax * c1 + 0.5 * jm * jm
+            jsw = math.sqrt(jsw2)
+            if jsw <= jmax:
+                return [(-smax, jsw / smax), (smax, max(jsw - jm, 0.0) / smax)]
+            coast = (c1 - (jmax * jmax - 0.5 * jm * jm) / smax) / jmax
+            return [(-smax, jmax / smax), (0.0, max(coast, 0.0)), (smax, (jmax - jm) / smax)]
+
+        def gain(jm: float) -> float:
+            return _run_plan(0.0, 0.0, c1, 0.0, [(s, dt, None) for s, dt in fall(jm)])[1]
+
+        need = self.vmax - v
+        g_lo, g_hi = gain(jm_hi), gain(0.0)
+        if not g_lo <= need <= g_hi:
+            return None
+        # gain falls with jm: root of need - gain(jm), increasing in jm
+        jm = _root(lambda q: need - gain(q), 0.0, jm_hi, need - g_hi, need - g_lo, 1e-15 * need)
+        down: Plan = [(s, dt, None) for s, dt in fall(jm)]
+        if down:
+            s, dt, _k = down[-1]
+            down[-1] = (s, dt, (0.0, -jm))
+        x, v, a, j = _run_plan(x, v, c1, 0.0, down)
+        rest = _vstop(v, a, j, self.lim)
+        return rise + down + rest, _run_plan(x, v, a, j, rest)[0]
+
+
+def _elapsed(pieces: Plan) -> float:
+    return sum(dt for _s, dt, _k in pieces)
+
+
+def _run_plan(x: float, v: float, a: float, j: float, pieces: Plan) -> State:
+    """The state after the pieces; a knot imposes its exact (a, j)."""
+    for s, dt, knot in pieces:
+        x, v, a, j = advance(x, v, a, j, s, dt)
+        if knot is not None:
+            a, j = knot
+    return x, v, a, j
+
+
+def _vstop(v: float, a: float, j: float, lim: Limits) -> Plan:
+    """The velocity-level stop of plan_stop from (v, a, j), in either direction."""
+    key = v if v != 0.0 else (a if a != 0.0 else j)
+    if key == 0.0:
+        return []
+    if key > 0.0:
+        return _stop_pieces(v, a, j, lim)
+    out: Plan = []
+    for s, dt, k in _stop_pieces(-v, -a, -j, lim):
+        out.append((-s, dt, None if k is None else (-k[0], -k[1])))
+    return out
+
+
+def _bracket_root(
+    f: Callable[[float], float], lo: float, hi: float, grow: float
+) -> tuple[float, float, float, float] | None:
+    """Widen [lo, hi] (lo down, hi up by ``grow`` doubling) until f(lo) < 0 <= f(hi)."""
+    f_lo, f_hi = f(lo), f(hi)
+    step = grow
+    for _ in range(60):
+        if f_lo < 0.0:
+            break
+        lo -= step
+        step *= 2.0
+        f_lo = f(lo)
+    step = grow
+    for _ in range(60):
+        if f_hi >= 0.0:
+            break
+        hi += step
+        step *= 2.0
+        f_hi = f(hi)
+    if not (f_lo < 0.0 <= f_hi):
+        return None
+    return lo, hi, f_lo, f_hi
+
+
+def _fastest(start: State, x1: float, lim: Limits, t_fallback: float) -> Trajectory | None:
+    """The fastest verified candidate of the families, or None (then stop-then-go)."""
+    x0, v0, a0, j0 = start
+    stop_x = _run_plan(0.0, v0, a0, j0, _vstop_full(v0, a0, j0, lim))[0]
+    dist = x1 - x0
+    sign = 1.0 if dist >= stop_x else -1.0
+    fr = _Frame(sign * v0, sign * a0, sign * j0, sign * dist, lim)
+    bounds = _promised(start, lim)
+    tol_x = END_TOLERANCE * max(1.0, abs(x1))
+    cands: list[Plan] = []
+
+    cruise = fr.cruise()
+    if cruise is not None:
+        cands.append(fr.pre + cruise[0])
+    else:
+        scale = max(abs(fr.dist), abs(stop_x), 1e-300)
+
+        def resid(p: float) -> float:
+            return (fr.free(p)[1] - fr.dist) / scale
+
+        br = _bracket_root(resid, -fr.amax, fr.amax, fr.amax)
+        if br is not None:
+            p = _root(resid, *br, 1e-15)
+            pieces, _x = fr.free(p)
+            free_plan = fr.pre + pieces
+            cands.append(free_plan)
+            if _peak_v(fr, free_plan) > fr.vmax * (1.0 + _BOUND_SLACK):
+                touch = _solve_touch(fr, br[0], br[1], scale)
+                if touch is not None:
+                    cands.insert(0, fr.pre + touch)
+    best: Trajectory | None = None
+    for pieces in cands:
+        traj = _build(start, pieces, sign, x1)
+        if traj.duration > t_fallback * (1.0 + 1e-12):
+            continue
+        if _verify(traj, x1, tol_x, lim, bounds) and (
+            best is None or traj.duration < best.duration
+        ):
+            best = traj
+    return best
+
+
+def _solve_touch(fr: _Frame, lo: float, hi: float, scale: float) -> Plan | None:
+    """The touching family's root in p over the part of [lo, hi] where it exists."""
+    n = 16
+    pts: list[tuple[float, float]] = []
+    for k in range(n + 1):
+        p = lo + (hi - lo) * k / n
+        got = fr.touch(p)
+        if got is not None:
+            pts.append((p, (got[1] - fr.dist) / scale))
+    for (pa, ra), (pb, rb) in zip(pts, pts[1:], strict=False):
+        if (ra < 0.0) != (rb < 0.0):
+
+            def resid(p: float) -> float:
+                got = fr.touch(p)
+                return math.nan if got is None else (got[1] - fr.dist) / scale
+
+            if ra < 0.0:
+                p = _root(resid, pa, pb, ra, rb, 1e-15)
+            else:
+                p = _root(lambda q: -resid(q), pa, pb, -ra, -rb, 1e-15)
+            got = fr.touch(p)
+            return None if got is None else got[0]
+    return None
+
+
+def _vstop_full(v: float, a: float, j: float, lim: Limits) -> Plan:
+    return _vstop(v, a, j, lim)
+
+
+def _peak_v(fr: _Frame, pieces: Plan) -> float:
+    x, v, a, j = 0.0, fr.v, fr.a, fr.j
+    if fr.pre:
+        # the jerk correction ran from the original state; its peak v is the state's hull
+        pieces = pieces[len(fr.pre) :]
+        x = fr.d
+    peak = v
+    for s, dt, knot in pieces:
+        for tau in _v_taus(a, j, s, dt):
+            peak = max(peak, advance(x, v, a, j, s, tau)[1])
+        x, v, a, j = advance(x, v, a, j, s, dt)
+        if knot is not None:
+            a, j = knot
+        peak = max(peak, v)
+    return peak
+
+
+def _v_taus(a: float, j: float, s: float, dt: float) -> list[float]:
+    """Times in (0, dt) where a = 0 (v's extrema) on a piece of snap s."""
+    out: list[float] = []
+    if s != 0.0:
+        disc = j * j - 2.0 * s * a
+        if disc >= 0.0:
+            r = math.sqrt(disc)
+            out = [(-j + r) / s, (-j - r) / s]
+    elif j != 0.0:
+        out = [-a / j]
+    return [t for t in out if 0.0 < t < dt]
+
+
+# -- building and checking ----------------------------------------------------------------
+
+
+def _build(start: State, pieces: Plan, sign: float, x1: float) -> Trajectory:
+    """Integrate the pieces from ``start`` with snaps times ``sign``; equal snaps merge."""
+    x, v, a, j = start
+    t = 0.0
+    segs: list[Segment] = []
+    cur: list[float] | None = None
+    for snap, dt, knot in pieces:
+        snap = sign * snap + 0.0
+        if dt > 0.0:
+            if cur is not None and cur[2] == snap:
+                cur[1] += dt
+            else:
+                if cur is not None:
+                    segs.append(Segment(*cur))
+                cur = [t, dt, snap, x, v, a, j]
+            x, v, a, j = advance(cur[3], cur[4], cur[5], cur[6], snap, cur[1])
+            t = cur[0] + cur[1]
+        if knot is not None and (cur is not None or segs):
+            a, j = sign * knot[0] + 0.0, sign * knot[1] + 0.0
+            if cur is not None:
+                segs.append(Segment(*cur))
+                cur = None
+    if cur is not None:
+        segs.append(Segment(*cur))
+    return Trajectory(PROFILE, segs, start, (x1, 0.0, 0.0, 0.0))
+
+
+def _promised(start: State, lim: Limits) -> tuple[float, float, float]:
+    """The docstring's bounds on |v|, |a|, |j| from ``start``."""
+    _x, v0, a0, j0 = start
+    vmax, amax, jmax, smax = lim.as_tuple()
+    jb = max(jmax, abs(j0))
+    a_ext = a0 + j0 * abs(j0) / (2.0 * smax)
+    ab = max(amax, abs(a0), abs(a_ext))
+    vb = vmax
+    if abs(v0) > vmax or ab > amax or jb > jmax:
+        # beyond the bounds: stage 1's hull (its peak |v|), as plan_stop promises
+        vb = max(vmax, _stage1_peak(v0, a0, j0, lim))
+    else:
+        vb = max(vmax, _stage1_peak(v0, a0, j0, lim))
+    return vb, ab, jb
+
+
+def _stage1_peak(v: float, a: float, j: float, lim: Limits) -> float:
+    pieces: Plan = []
+    x = 0.0
+    peak = abs(v)
+    jmax, smax = lim.jmax, lim.smax
+    if abs(j) > jmax:
+        dt = (abs(j) - jmax) / smax
+        snap = -math.copysign(smax, j)
+        for tau in _v_taus(a, j, snap, dt):
+            peak = max(peak, abs(advance(x, v, a, j, snap, tau)[1]))
+        x, v, a, j = advance(x, v, a, j, snap, dt)
+        j = math.copysign(jmax, j)
+        peak = max(peak, abs(v))
+    pieces = [(s, dt, None) for s, dt in _to_target(a, j, 0.0, smax, jmax)]
+    for s, dt, _k in pieces:
+        for tau in _v_taus(a, j, s, dt):
+            peak = max(peak, abs(advance(x, v, a, j, s, tau)[1]))
+        x, v, a, j = advance(x, v, a, j, s, dt)
+        peak = max(peak, abs(v))
+    return peak
+
+
+def _verify(
+    traj: Trajectory, x1: float, tol_x: float, lim: Limits, bounds: tuple[float, float, float]
+) -> bool:
+    """Bounds at every segment's analytic extrema, and the end at rest on the target."""
+    if not traj.segments or not math.isfinite(traj.duration):
+        return False
+    vb, ab, jb = (b * (1.0 + _BOUND_SLACK) for b in bounds)
+    for seg in traj.segments:
+        s, dt = seg.snap, seg.duration
+        a0, j0 = seg.a0, seg.j0
+        x, v, a, j = seg.end()
+        if abs(v) > vb or abs(a) > ab or abs(j) > jb:
+            return False
+        for tau in _v_taus(a0, j0, s, dt):
+            if abs(seg.at(tau)[1]) > vb:
+                return False
+        if s != 0.0:
+            tau = -j0 / s
+            if 0.0 < tau < dt and abs(seg.at(tau)[2]) > ab:
+                return False
+    x, v, a, j = traj.segments[-1].end()
+    return (
+        abs(x - x1) <= tol_x
+        and abs(v) <= END_TOLERANCE * lim.vmax
+        and abs(a) <= END_TOLERANCE * lim.amax
+        and abs(j) <= END_TOLERANCE * lim.jmax
+    )
 
 
 __all__ = ["PROFILE", "plan_from_state"]
