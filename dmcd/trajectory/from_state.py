@@ -144,6 +144,16 @@ class _Frame:
         rest = _vstop(v, a, j, self.lim)
         return rise + rest, _run_plan(x, v, a, j, rest)[0]
 
+    def notch(self, tau: float) -> tuple[Plan, float]:
+        """With j < 0: a notch in the jerk (+d tau, -d tau) delays the fall, then the stop."""
+        smax = self.smax
+        x, v, a, j = advance(self.d, self.v, self.a, self.j, smax, tau)
+        x, v, a, j = advance(x, v, a, j, -smax, tau)
+        j = self.j  # exactly back on the state's jerk
+        rest = _vstop(v, a, j, self.lim)
+        notch: Plan = [(smax, tau, None), (-smax, tau, (a, j))]
+        return notch + rest, _run_plan(x, v, a, j, rest)[0]
+
     def cruise(self) -> tuple[Plan, float, float] | None:
         """The velocity-level move to (vmax, 0, 0) and the deceleration; None if no cruise.
 
@@ -266,6 +276,18 @@ def _fastest(start: State, x1: float, lim: Limits, t_fallback: float) -> Traject
         def resid(p: float) -> float:
             return (fr.free(p)[1] - fr.dist) / scale
 
+        if fr.j < 0.0:
+            tau_hi = -fr.j / fr.smax
+            x_hi = fr.notch(tau_hi)[1]
+            if fr.dist <= x_hi:
+
+                def resid_n(tau: float) -> float:
+                    return (fr.notch(tau)[1] - fr.dist) / scale
+
+                r_lo = resid_n(0.0)
+                if r_lo < 0.0:
+                    tau = _root(resid_n, 0.0, tau_hi, r_lo, (x_hi - fr.dist) / scale, 1e-15)
+                    cands.append(fr.pre + fr.notch(tau)[0])
         br = _bracket_root(resid, -fr.amax, fr.amax, fr.amax)
         if br is not None:
             p = _root(resid, *br, 1e-15)
