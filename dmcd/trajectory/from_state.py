@@ -172,35 +172,50 @@ class _Frame:
         hold = (self.dist - x_end) / v
         return move + [(0.0, hold, (0.0, 0.0))] + dec, x_end, hold
 
-    def touch(self, p: float) -> tuple[Plan, float] | None:
-        """The touching family at p: the fall from c1 reaches a = 0 at v = vmax."""
-        rise, (x, v, c1, _j) = self.rise(p)
-        if not c1 > 0.0:
-            return None
+    def fall(self, c1: float, jm: float) -> Plan:
+        """Minimum time (c1, 0) -> (0, -jm) for c1 > 0: -d, a coast at -ĵ if needed, +d."""
         smax, jmax = self.smax, self.jmax
-        jm_hi = min(jmax, math.sqrt(2.0 * smax * c1))
-
-        def fall(jm: float) -> list[tuple[float, float]]:
-            jsw2 = smax * c1 + 0.5 * jm * jm
-            jsw = math.sqrt(jsw2)
-            if jsw <= jmax:
-                return [(-smax, jsw / smax), (smax, max(jsw - jm, 0.0) / smax)]
+        jsw = math.sqrt(smax * c1 + 0.5 * jm * jm)
+        if jsw <= jmax:
+            out: Plan = [(-smax, jsw / smax, None), (smax, max(jsw - jm, 0.0) / smax, None)]
+        else:
             coast = (c1 - (jmax * jmax - 0.5 * jm * jm) / smax) / jmax
-            return [(-smax, jmax / smax), (0.0, max(coast, 0.0)), (smax, (jmax - jm) / smax)]
+            out = [
+                (-smax, jmax / smax, None),
+                (0.0, max(coast, 0.0), None),
+                (smax, (jmax - jm) / smax, None),
+            ]
+        s, dt, _k = out[-1]
+        out[-1] = (s, dt, (0.0, -jm))
+        return out
 
-        def gain(jm: float) -> float:
-            return _run_plan(0.0, 0.0, c1, 0.0, [(s, dt, None) for s, dt in fall(jm)])[1]
+    def touch(self, jm: float) -> tuple[Plan, float] | None:
+        """The touching family at kink jerk jm: the fall from c1 reaches a = 0 at v = v̂.
 
-        need = self.vmax - v
-        g_lo, g_hi = gain(jm_hi), gain(0.0)
-        if not g_lo <= need <= g_hi:
+        The rise parameter p comes from "v = v̂ at a = 0" (v there grows with p).
+        """
+        c_min = 0.5 * jm * jm / self.smax  # the least c1 from which a fall reaches -jm
+        if c_min > self.amax:
             return None
-        # gain falls with jm: root of need - gain(jm), increasing in jm
-        jm = _root(lambda q: need - gain(q), 0.0, jm_hi, need - g_hi, need - g_lo, 1e-15 * need)
-        down: Plan = [(s, dt, None) for s, dt in fall(jm)]
-        if down:
-            s, dt, _k = down[-1]
-            down[-1] = (s, dt, (0.0, -jm))
+
+        def v_cross(p: float) -> float:
+            rise, (_x, v, c1, _j) = self.rise(p)
+            return _run_plan(0.0, v, c1, 0.0, self.fall(c1, jm))[1] - self.vmax
+
+        lo = max(c_min, 1e-300)
+        f_lo = v_cross(lo)
+        if f_lo > 0.0:
+            return None
+        br = _bracket_root(v_cross, lo, max(2.0 * lo, 0.5 * self.amax), self.amax)
+        if br is None:
+            lo, hi, f_hi = lo, lo, f_lo
+        else:
+            lo, hi, f_lo, f_hi = br
+            lo = max(lo, c_min)
+            f_lo = v_cross(lo)
+        p = _root(v_cross, lo, hi, f_lo, f_hi, 1e-15 * self.vmax)
+        rise, (x, v, c1, _j) = self.rise(p)
+        down = self.fall(c1, jm)
         x, v, a, j = _run_plan(x, v, c1, 0.0, down)
         rest = _vstop(v, a, j, self.lim)
         return rise + down + rest, _run_plan(x, v, a, j, rest)[0]
@@ -263,7 +278,6 @@ def _fastest(start: State, x1: float, lim: Limits, t_fallback: float) -> Traject
     dist = x1 - x0
     sign = 1.0 if dist >= stop_x else -1.0
     fr = _Frame(sign * v0, sign * a0, sign * j0, sign * dist, lim)
-    bounds = _promised(start, lim)
     tol_x = END_TOLERANCE * max(1.0, abs(x1))
     cands: list[Plan] = []
 
@@ -295,44 +309,36 @@ def _fastest(start: State, x1: float, lim: Limits, t_fallback: float) -> Traject
             free_plan = fr.pre + pieces
             cands.append(free_plan)
             if _peak_v(fr, free_plan) > fr.vmax * (1.0 + _BOUND_SLACK):
-                touch = _solve_touch(fr, br[0], br[1], scale)
+                touch = _solve_touch(fr, scale)
                 if touch is not None:
                     cands.insert(0, fr.pre + touch)
-    best: Trajectory | None = None
-    for pieces in cands:
-        traj = _build(start, pieces, sign, x1)
-        if traj.duration > t_fallback * (1.0 + 1e-12):
-            continue
-        if _verify(traj, x1, tol_x, lim, bounds) and (
-            best is None or traj.duration < best.duration
-        ):
-            best = traj
-    return best
-
-
-def _solve_touch(fr: _Frame, lo: float, hi: float, scale: float) -> Plan | None:
-    """The touching family's root in p over the part of [lo, hi] where it exists."""
-    n = 16
-    pts: list[tuple[float, float]] = []
-    for k in range(n + 1):
-        p = lo + (hi - lo) * k / n
-        got = fr.touch(p)
-        if got is not None:
-            pts.append((p, (got[1] - fr.dist) / scale))
-    for (pa, ra), (pb, rb) in zip(pts, pts[1:], strict=False):
-        if (ra < 0.0) != (rb < 0.0):
-
-            def resid(p: float) -> float:
-                got = fr.touch(p)
-                return math.nan if got is None else (got[1] - fr.dist) / scale
-
-            if ra < 0.0:
-                p = _root(resid, pa, pb, ra, rb, 1e-15)
-            else:
-                p = _root(lambda q: -resid(q), pa, pb, -ra, -rb, 1e-15)
-            got = fr.touch(p)
-            return None if got is None else got[0]
+    trajs = [_build(start, pieces, sign, x1) for pieces in cands]
+    trajs = [t for t in trajs if t.duration <= t_fallback * (1.0 + 1e-12)]
+    trajs.sort(key=lambda t: t.duration)
+    # within the limits if any candidate is, else within the promised (wider) bounds
+    for bounds in ((lim.vmax, lim.amax, lim.jmax), _promised(start, lim)):
+        for traj in trajs:
+            if _verify(traj, x1, tol_x, lim, bounds):
+                return traj
     return None
+
+
+def _solve_touch(fr: _Frame, scale: float) -> Plan | None:
+    """The touching family's root in the kink jerk jm: X(0) is the cruise family's end."""
+    jm_top = min(fr.jmax, math.sqrt(2.0 * fr.smax * fr.amax))
+
+    def resid(jm: float) -> float:
+        got = fr.touch(jm)
+        return -1.0 if got is None else (got[1] - fr.dist) / scale
+
+    r_hi = resid(0.0)  # the nested fall: beyond the target, else the cruise would exist
+    r_lo = resid(jm_top)
+    if not (r_lo < 0.0 <= r_hi):
+        return None
+    # X falls as jm grows: root of -resid, increasing in jm
+    jm = _root(lambda q: -resid(q), 0.0, jm_top, -r_hi, -r_lo, 1e-15)
+    got = fr.touch(jm)
+    return None if got is None else got[0]
 
 
 def _vstop_full(v: float, a: float, j: float, lim: Limits) -> Plan:
@@ -400,19 +406,14 @@ def _build(start: State, pieces: Plan, sign: float, x1: float) -> Trajectory:
 
 
 def _promised(start: State, lim: Limits) -> tuple[float, float, float]:
-    """The docstring's bounds on |v|, |a|, |j| from ``start``."""
+    """The docstring's bounds on |v|, |a|, |j| from ``start`` (the limits when inside)."""
     _x, v0, a0, j0 = start
     vmax, amax, jmax, smax = lim.as_tuple()
     jb = max(jmax, abs(j0))
     a_ext = a0 + j0 * abs(j0) / (2.0 * smax)
     ab = max(amax, abs(a0), abs(a_ext))
-    vb = vmax
-    if abs(v0) > vmax or ab > amax or jb > jmax:
-        # beyond the bounds: stage 1's hull (its peak |v|), as plan_stop promises
-        vb = max(vmax, _stage1_peak(v0, a0, j0, lim))
-    else:
-        vb = max(vmax, _stage1_peak(v0, a0, j0, lim))
-    return vb, ab, jb
+    # stage 1's hull (its peak |v|), as plan_stop promises
+    return max(vmax, _stage1_peak(v0, a0, j0, lim)), ab, jb
 
 
 def _stage1_peak(v: float, a: float, j: float, lim: Limits) -> float:
