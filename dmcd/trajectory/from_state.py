@@ -271,6 +271,38 @@ def _bracket_root(
     return lo, hi, f_lo, f_hi
 
 
+def _all_roots(f: Callable[[float], float], fr: _Frame) -> list[float]:
+    """Every root of f found between knots: ±amax, ±amax/2, 0 and a_ext (where the rise
+    turns from a trough to a peak and x dips sharply), widened by holds at the ends."""
+    amax = fr.amax
+    a_ext = fr.a + fr.j * abs(fr.j) / (2.0 * fr.smax)
+    knots = sorted({-amax, -0.5 * amax, 0.0, 0.5 * amax, amax, min(max(a_ext, -amax), amax)})
+    vals = [f(p) for p in knots]
+    step = amax
+    for _ in range(60):
+        if vals[0] < 0.0:
+            break
+        knots.insert(0, knots[0] - step)
+        vals.insert(0, f(knots[0]))
+        step *= 2.0
+    step = amax
+    for _ in range(60):
+        if vals[-1] >= 0.0:
+            break
+        knots.append(knots[-1] + step)
+        vals.append(f(knots[-1]))
+        step *= 2.0
+    roots: list[float] = []
+    for (pa, ra), (pb, rb) in zip(
+        zip(knots, vals, strict=True), zip(knots[1:], vals[1:], strict=True), strict=False
+    ):
+        if ra < 0.0 <= rb:
+            roots.append(_root(f, pa, pb, ra, rb, 1e-15))
+        elif rb < 0.0 <= ra:
+            roots.append(_root(lambda q: -f(q), pa, pb, -ra, -rb, 1e-15))
+    return roots
+
+
 def _fastest(start: State, x1: float, lim: Limits, t_fallback: float) -> Trajectory | None:
     """The fastest verified candidate of the families, or None (then stop-then-go)."""
     x0, v0, a0, j0 = start
@@ -302,16 +334,16 @@ def _fastest(start: State, x1: float, lim: Limits, t_fallback: float) -> Traject
                 if r_lo < 0.0:
                     tau = _root(resid_n, 0.0, tau_hi, r_lo, (x_hi - fr.dist) / scale, 1e-15)
                     cands.append(fr.pre + fr.notch(tau)[0])
-        br = _bracket_root(resid, -fr.amax, fr.amax, fr.amax)
-        if br is not None:
-            p = _root(resid, *br, 1e-15)
+        touched = False
+        for p in _all_roots(resid, fr):
             pieces, _x = fr.free(p)
             free_plan = fr.pre + pieces
             cands.append(free_plan)
-            if _peak_v(fr, free_plan) > fr.vmax * (1.0 + _BOUND_SLACK):
+            if not touched and _peak_v(fr, free_plan) > fr.vmax * (1.0 + _BOUND_SLACK):
+                touched = True
                 touch = _solve_touch(fr, scale)
                 if touch is not None:
-                    cands.insert(0, fr.pre + touch)
+                    cands.append(fr.pre + touch)
     trajs = [_build(start, pieces, sign, x1) for pieces in cands]
     trajs = [t for t in trajs if t.duration <= t_fallback * (1.0 + 1e-12)]
     trajs.sort(key=lambda t: t.duration)
