@@ -27,7 +27,16 @@ from dmcd.trajectory.limits import Limits, check_finite
 from dmcd.trajectory.planner import END_TOLERANCE, plan
 from dmcd.trajectory.seed_profile import accel_pieces, seed_times
 from dmcd.trajectory.segments import Segment, State, Trajectory, advance
-from dmcd.trajectory.stop import Plan, _root, _stop_pieces, _to_target, plan_stop
+from dmcd.trajectory.stop import (
+    _NOISE,
+    Plan,
+    _phase2,
+    _root,
+    _solve_plateau,
+    _stop_pieces,
+    _to_target,
+    plan_stop,
+)
 
 PROFILE = "optimal"
 _COMPONENTS = ("x", "v", "a", "j")
@@ -141,7 +150,7 @@ class _Frame:
     def free(self, p: float) -> tuple[Plan, float]:
         """The free family at p: its pieces (after the jerk correction) and end position."""
         rise, (x, v, a, j) = self.rise(p)
-        rest = _vstop(v, a, j, self.lim)
+        rest = _vstop_level(v, a, self.lim)
         return rise + rest, _run_plan(x, v, a, j, rest)[0]
 
     def notch(self, tau: float) -> tuple[Plan, float]:
@@ -206,13 +215,17 @@ class _Frame:
         f_lo = v_cross(lo)
         if f_lo > 0.0:
             return None
-        br = _bracket_root(v_cross, lo, max(2.0 * lo, 0.5 * self.amax), self.amax)
-        if br is None:
-            lo, hi, f_hi = lo, lo, f_lo
-        else:
-            lo, hi, f_lo, f_hi = br
-            lo = max(lo, c_min)
-            f_lo = v_cross(lo)
+        hi, step = max(2.0 * lo, 0.5 * self.amax), self.amax
+        f_hi = v_cross(hi)
+        for _ in range(60):
+            if f_hi >= 0.0:
+                break
+            lo, f_lo = hi, f_hi
+            hi += step
+            step *= 2.0
+            f_hi = v_cross(hi)
+        if f_hi < 0.0:
+            return None
         p = _root(v_cross, lo, hi, f_lo, f_hi, 1e-15 * self.vmax)
         rise, (x, v, c1, _j) = self.rise(p)
         down = self.fall(c1, jm)
@@ -244,6 +257,44 @@ def _vstop(v: float, a: float, j: float, lim: Limits) -> Plan:
     out: Plan = []
     for s, dt, k in _stop_pieces(-v, -a, -j, lim):
         out.append((-s, dt, None if k is None else (-k[0], -k[1])))
+    return out
+
+
+def _vstop_level(v: float, c1: float, lim: Limits) -> Plan:
+    """``_vstop(v, c1, 0)`` in closed forms: the stop's plateau root from a level c1.
+
+    From j = 0 every minimum-time (c1, 0) -> (c2, 0) is point-symmetric, so its velocity
+    gain is (c1 + c2)/2 times its duration: the residual costs a few flops, not a path.
+    """
+    if c1 == 0.0 or v == 0.0:
+        return _vstop(v, c1, 0.0, lim)
+    amax, jmax, smax = lim.amax, lim.jmax, lim.smax
+    stage1 = _to_target(c1, 0.0, 0.0, smax, jmax)
+    t1 = stage1[0][1] + stage1[1][1] + (stage1[2][1] if len(stage1) > 2 else 0.0)
+    v1 = v + 0.5 * c1 * t1
+    vscale = abs(v) + abs(v1) + abs(c1) * t1
+    if abs(v1) <= _NOISE * vscale:
+        return [(s, dt, None) for s, dt in stage1]
+    d = -1.0 if v1 > 0.0 else 1.0
+    rj = jmax / smax
+    lim_d = jmax * rj  # the jump at which the jerk bound starts to bind
+
+    def span(delta: float) -> float:
+        """Duration of the minimum-time (c, 0) -> (c ± delta, 0)."""
+        return 2.0 * math.sqrt(delta / smax) if delta <= lim_d else delta / jmax + rj
+
+    def residual(c: float) -> float:
+        c2 = d * c
+        return d * (v + 0.5 * (c1 + c2) * span(abs(c1 - c2))) + 0.5 * c * span(c)
+
+    c, hold = _solve_plateau(residual, d * v1, d * c1, amax, vscale)
+    phase1 = _to_target(c1, 0.0, d * c, smax, jmax)
+    out: Plan = [(s, dt, None) for s, dt in phase1]
+    if hold > 0.0 and out:
+        s, dt, _k = out[-1]
+        out[-1] = (s, dt, (d * c, 0.0))
+        out.append((0.0, hold, (d * c, 0.0)))
+    out += [(s, dt, None) for s, dt in _phase2(c, d, smax, jmax)]
     return out
 
 
