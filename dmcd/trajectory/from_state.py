@@ -81,14 +81,15 @@ def plan_from_state(state: State, x1: float, limits: Limits) -> Trajectory:
     if v0 == 0.0 and a0 == 0.0 and j0 == 0.0:
         return plan(x0, x1, limits)
     try:
-        fallback = _stop_then_go(start, x1, limits)
-        best = _fastest(start, x1, limits, fallback.duration)
+        best = _fastest(start, x1, limits)
+        if best is None:
+            best = _stop_then_go(start, x1, limits)
     except (OverflowError, ZeroDivisionError, ValueError) as exc:
         raise PlanningError(
             f"cannot plan from {start!r} to {x1!r} m within {limits}: the numbers leave the "
             f"range of exact float arithmetic ({exc}); rescale the limits or the state"
         ) from exc
-    return best if best is not None else fallback
+    return best
 
 
 def _stop_then_go(start: State, x1: float, limits: Limits) -> Trajectory:
@@ -323,11 +324,11 @@ def _bracket_root(
 
 
 def _all_roots(f: Callable[[float], float], fr: _Frame) -> list[float]:
-    """Every root of f found between knots: ±amax, ±amax/2, 0 and a_ext (where the rise
-    turns from a trough to a peak and x dips sharply), widened by holds at the ends."""
+    """Every root of f found between knots: ±amax, 0 and a_ext (where the rise turns from
+    a trough to a peak and x dips sharply), widened by holds at the ends."""
     amax = fr.amax
     a_ext = fr.a + fr.j * abs(fr.j) / (2.0 * fr.smax)
-    knots = sorted({-amax, -0.5 * amax, 0.0, 0.5 * amax, amax, min(max(a_ext, -amax), amax)})
+    knots = sorted({-amax, 0.0, amax, min(max(a_ext, -amax), amax)})
     vals = [f(p) for p in knots]
     step = amax
     for _ in range(60):
@@ -354,7 +355,7 @@ def _all_roots(f: Callable[[float], float], fr: _Frame) -> list[float]:
     return roots
 
 
-def _fastest(start: State, x1: float, lim: Limits, t_fallback: float) -> Trajectory | None:
+def _fastest(start: State, x1: float, lim: Limits) -> Trajectory | None:
     """The fastest verified candidate of the families, or None (then stop-then-go)."""
     x0, v0, a0, j0 = start
     stop_x = _run_plan(0.0, v0, a0, j0, _vstop_full(v0, a0, j0, lim))[0]
@@ -396,13 +397,15 @@ def _fastest(start: State, x1: float, lim: Limits, t_fallback: float) -> Traject
                 if touch is not None:
                     cands.append(fr.pre + touch)
     trajs = [_build(start, pieces, sign, x1) for pieces in cands]
-    trajs = [t for t in trajs if t.duration <= t_fallback * (1.0 + 1e-12)]
     trajs.sort(key=lambda t: t.duration)
     # within the limits if any candidate is, else within the promised (wider) bounds
-    for bounds in ((lim.vmax, lim.amax, lim.jmax), _promised(start, lim)):
-        for traj in trajs:
-            if _verify(traj, x1, tol_x, lim, bounds):
-                return traj
+    for traj in trajs:
+        if _verify(traj, x1, tol_x, lim, (lim.vmax, lim.amax, lim.jmax)):
+            return traj
+    wider = _promised(start, lim)
+    for traj in trajs:
+        if _verify(traj, x1, tol_x, lim, wider):
+            return traj
     return None
 
 
