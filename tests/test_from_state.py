@@ -48,13 +48,17 @@ def limits(draw: st.DrawFn) -> Limits:
         return CART
     scale = 10.0 ** draw(st.floats(min_value=-3.0, max_value=3.0))
     return Limits(
-        *(b * scale * 10.0 ** draw(st.floats(min_value=-1.0, max_value=1.0)) for b in CART.as_tuple())
+        *(
+            b * scale * 10.0 ** draw(st.floats(min_value=-1.0, max_value=1.0))
+            for b in CART.as_tuple()
+        )
     )
 
 
 def _length(draw: st.DrawFn, lim: Limits) -> float:
     """A distance from far below to far above the move's natural length vmax²/amax."""
-    return 10.0 ** draw(st.floats(min_value=-4.0, max_value=1.5)) * lim.vmax**2 / lim.amax
+    exponent: float = draw(st.floats(min_value=-4.0, max_value=1.5))
+    return float(10.0**exponent) * lim.vmax**2 / lim.amax
 
 
 @st.composite
@@ -102,7 +106,7 @@ def stage1_peak_v(state: State, lim: Limits) -> float:
 
 def promised(state: State, lim: Limits) -> tuple[float, float, float, float]:
     """The docstring's bounds: the limits, widened only by a state beyond them."""
-    _x, v0, a0, j0 = state
+    _x, _v0, a0, j0 = state
     a_ext = a0 + j0 * abs(j0) / (2.0 * lim.smax)
     return (
         lim.vmax,
@@ -167,7 +171,9 @@ TOUCHING_MOVE = plan(0.0, 0.005, TOUCHING)
 @example((TOUCHING_MOVE.sample(0.3 * TOUCHING_MOVE.duration), -0.002, TOUCHING))
 @example((plan(0.05, 0.1, CART).sample(2.0), 0.2, CART))  # the seed's Figure 3 move
 @example((plan(0.05, 0.1, CART).sample(2.0), 0.0, CART))
-def test_from_a_state_of_a_planned_move_within_all_limits(case: tuple[State, float, Limits]) -> None:
+def test_from_a_state_of_a_planned_move_within_all_limits(
+    case: tuple[State, float, Limits],
+) -> None:
     state, x1, lim = case
     traj = plan_from_state(state, x1, lim)
     if state[1:] == (0.0, 0.0, 0.0) and state[0] == x1:

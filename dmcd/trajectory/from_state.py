@@ -180,7 +180,7 @@ class _Frame:
         if not (v > 0.0 and x_end <= self.dist):
             return None
         hold = (self.dist - x_end) / v
-        return move + [(0.0, hold, (0.0, 0.0))] + dec, x_end, hold
+        return [*move, (0.0, hold, (0.0, 0.0)), *dec], x_end, hold
 
     def fall(self, c1: float, jm: float) -> Plan:
         """Minimum time (c1, 0) -> (0, -jm) for c1 > 0: -d, a coast at -ĵ if needed, +d."""
@@ -209,7 +209,7 @@ class _Frame:
             return None
 
         def v_cross(p: float) -> float:
-            rise, (_x, v, c1, _j) = self.rise(p)
+            _rise, (_x, v, c1, _j) = self.rise(p)
             return _run_plan(0.0, v, c1, 0.0, self.fall(c1, jm))[1] - self.vmax
 
         lo = max(c_min, 1e-300)
@@ -233,10 +233,6 @@ class _Frame:
         x, v, a, j = _run_plan(x, v, c1, 0.0, down)
         rest = _vstop(v, a, j, self.lim)
         return rise + down + rest, _run_plan(x, v, a, j, rest)[0]
-
-
-def _elapsed(pieces: Plan) -> float:
-    return sum(dt for _s, dt, _k in pieces)
 
 
 def _run_plan(x: float, v: float, a: float, j: float, pieces: Plan) -> State:
@@ -299,31 +295,7 @@ def _vstop_level(v: float, c1: float, lim: Limits) -> Plan:
     return out
 
 
-def _bracket_root(
-    f: Callable[[float], float], lo: float, hi: float, grow: float
-) -> tuple[float, float, float, float] | None:
-    """Widen [lo, hi] (lo down, hi up by ``grow`` doubling) until f(lo) < 0 <= f(hi)."""
-    f_lo, f_hi = f(lo), f(hi)
-    step = grow
-    for _ in range(60):
-        if f_lo < 0.0:
-            break
-        lo -= step
-        step *= 2.0
-        f_lo = f(lo)
-    step = grow
-    for _ in range(60):
-        if f_hi >= 0.0:
-            break
-        hi += step
-        step *= 2.0
-        f_hi = f(hi)
-    if not (f_lo < 0.0 <= f_hi):
-        return None
-    return lo, hi, f_lo, f_hi
-
-
-def _all_roots(f: Callable[[float], float], fr: _Frame) -> list[float]:
+def _all_roots(f: Callable[[float], float], fr: _Frame, tol: float) -> list[float]:
     """Every root of f found between knots: ±amax, 0 and a_ext (where the rise turns from
     a trough to a peak and x dips sharply), widened by holds at the ends."""
     amax = fr.amax
@@ -349,16 +321,16 @@ def _all_roots(f: Callable[[float], float], fr: _Frame) -> list[float]:
         zip(knots, vals, strict=True), zip(knots[1:], vals[1:], strict=True), strict=False
     ):
         if ra < 0.0 <= rb:
-            roots.append(_root(f, pa, pb, ra, rb, 1e-15))
+            roots.append(_root(f, pa, pb, ra, rb, tol))
         elif rb < 0.0 <= ra:
-            roots.append(_root(lambda q: -f(q), pa, pb, -ra, -rb, 1e-15))
+            roots.append(_root(lambda q: -f(q), pa, pb, -ra, -rb, tol))
     return roots
 
 
 def _fastest(start: State, x1: float, lim: Limits) -> Trajectory | None:
     """The fastest verified candidate of the families, or None (then stop-then-go)."""
     x0, v0, a0, j0 = start
-    stop_x = _run_plan(0.0, v0, a0, j0, _vstop_full(v0, a0, j0, lim))[0]
+    stop_x = _run_plan(0.0, v0, a0, j0, _vstop(v0, a0, j0, lim))[0]
     dist = x1 - x0
     sign = 1.0 if dist >= stop_x else -1.0
     fr = _Frame(sign * v0, sign * a0, sign * j0, sign * dist, lim)
@@ -370,6 +342,8 @@ def _fastest(start: State, x1: float, lim: Limits) -> Trajectory | None:
         cands.append(fr.pre + cruise[0])
     else:
         scale = max(abs(fr.dist), abs(stop_x), 1e-300)
+        # the position residual's tolerance: 1e-3 of the end accuracy promised, in m
+        tol = max(1e-15, min(1e-9, 1e-3 * tol_x / scale))
 
         def resid(p: float) -> float:
             return (fr.free(p)[1] - fr.dist) / scale
@@ -384,16 +358,16 @@ def _fastest(start: State, x1: float, lim: Limits) -> Trajectory | None:
 
                 r_lo = resid_n(0.0)
                 if r_lo < 0.0:
-                    tau = _root(resid_n, 0.0, tau_hi, r_lo, (x_hi - fr.dist) / scale, 1e-15)
+                    tau = _root(resid_n, 0.0, tau_hi, r_lo, (x_hi - fr.dist) / scale, tol)
                     cands.append(fr.pre + fr.notch(tau)[0])
         touched = False
-        for p in _all_roots(resid, fr):
+        for p in _all_roots(resid, fr, tol):
             pieces, _x = fr.free(p)
             free_plan = fr.pre + pieces
             cands.append(free_plan)
             if not touched and _peak_v(fr, free_plan) > fr.vmax * (1.0 + _BOUND_SLACK):
                 touched = True
-                touch = _solve_touch(fr, scale)
+                touch = _solve_touch(fr, scale, tol)
                 if touch is not None:
                     cands.append(fr.pre + touch)
     trajs = [_build(start, pieces, sign, x1) for pieces in cands]
@@ -409,7 +383,7 @@ def _fastest(start: State, x1: float, lim: Limits) -> Trajectory | None:
     return None
 
 
-def _solve_touch(fr: _Frame, scale: float) -> Plan | None:
+def _solve_touch(fr: _Frame, scale: float, tol: float) -> Plan | None:
     """The touching family's root in the kink jerk jm: X(0) is the cruise family's end."""
     jm_top = min(fr.jmax, math.sqrt(2.0 * fr.smax * fr.amax))
 
@@ -422,13 +396,9 @@ def _solve_touch(fr: _Frame, scale: float) -> Plan | None:
     if not (r_lo < 0.0 <= r_hi):
         return None
     # X falls as jm grows: root of -resid, increasing in jm
-    jm = _root(lambda q: -resid(q), 0.0, jm_top, -r_hi, -r_lo, 1e-15)
+    jm = _root(lambda q: -resid(q), 0.0, jm_top, -r_hi, -r_lo, tol)
     got = fr.touch(jm)
     return None if got is None else got[0]
-
-
-def _vstop_full(v: float, a: float, j: float, lim: Limits) -> Plan:
-    return _vstop(v, a, j, lim)
 
 
 def _peak_v(fr: _Frame, pieces: Plan) -> float:
