@@ -1,7 +1,7 @@
 """plan_from_state: the time-optimal move from any state to rest at a target.
 
 All hypothesis tests are derandomised (the suite is deterministic); their max_examples sum
-to 2400. Limits span six decades (1e-3..1e3 times the reference cart's). States are taken
+to 2600. Limits span six decades (1e-3..1e3 times the reference cart's). States are taken
 on planned moves, on planned stops, on plans of plan_from_state itself, and beyond the
 bounds (a move at higher limits, planned from with lower ones).
 
@@ -27,6 +27,7 @@ from tests.trajectory_checks import segment_extremes
 REL = 1e-9
 CART = Limits(vmax=0.04, amax=0.02, jmax=0.03, smax=0.1)  # dmcd.schema MoveConfig defaults
 GRID = 400
+SLACK = 1e-9  # relative: the same durations summed in another order (tests/test_from_state_lp)
 
 
 def _settings(n: int) -> settings:
@@ -171,6 +172,24 @@ TOUCHING_MOVE = plan(0.0, 0.005, TOUCHING)
 @example((TOUCHING_MOVE.sample(0.3 * TOUCHING_MOVE.duration), -0.002, TOUCHING))
 @example((plan(0.05, 0.1, CART).sample(2.0), 0.2, CART))  # the seed's Figure 3 move
 @example((plan(0.05, 0.1, CART).sample(2.0), 0.0, CART))
+# three states the LP showed needed a family beyond free + cruise: a notch in the jerk (a
+# fall on the jerk bound, target a little beyond the stop), a reversal from a cruise into
+# vmax (touching), and a root of the free family on the far side of a_ext
+@example(
+    (
+        (0.04611158446251744, 0.02500908111480974, 0.0027698863720648503, -0.004622111611082342),
+        0.12924948149276067,
+        Limits(0.0803981280136955, 0.0755921500292167, 0.004622111611082342, 0.011394491612289418),
+    )
+)
+@example(((0.13227057221687227, 0.04, 8.673617379884035e-19, 0.0), 0.07641218904192189, CART))
+@example(
+    (
+        (0.0024439262298569684, 0.002352215065778977, -0.006806018005100007, -0.006920998443971663),
+        0.00271699844740525,
+        CART,
+    )
+)
 def test_from_a_state_of_a_planned_move_within_all_limits(
     case: tuple[State, float, Limits],
 ) -> None:
@@ -180,7 +199,7 @@ def test_from_a_state_of_a_planned_move_within_all_limits(
         assert traj.duration == 0.0 and traj.end == (x1, 0.0, 0.0, 0.0)
         return
     check_plan(traj, state, x1, lim.as_tuple())
-    assert traj.duration <= stop_then_go(state, x1, lim) * (1.0 + 1e-12)
+    assert traj.duration <= stop_then_go(state, x1, lim) * (1.0 + SLACK)
 
 
 @_settings(600)
@@ -194,7 +213,7 @@ def test_from_a_state_beyond_the_bounds_keeps_the_guarantees(
         return
     vb, ab, jb, sb = promised(state, lim)
     check_plan(traj, state, x1, (max(vb, stage1_peak_v(state, lim)), ab, jb, sb))
-    assert traj.duration <= stop_then_go(state, x1, lim) * (1.0 + 1e-12)
+    assert traj.duration <= stop_then_go(state, x1, lim) * (1.0 + SLACK)
 
 
 @_settings(300)
@@ -221,6 +240,23 @@ def test_mirror_symmetry(case: tuple[State, float, Limits]) -> None:
         got, neg = traj.sample(t), mirror.sample(t)
         for g, n, b in zip(got, neg, (max(1.0, abs(x1)), *lim.as_tuple()[:3]), strict=False):
             assert abs(g + n) <= 1e-7 * b, (t, got, neg)
+
+
+@_settings(200)
+@given(lowered_states())
+def test_a_jerk_beyond_the_bound_comes_back_at_full_snap(case: tuple[State, float, Limits]) -> None:
+    state, x1, lim = case
+    j0 = state[3]
+    if abs(j0) <= lim.jmax:
+        return
+    traj = plan_from_state(state, x1, lim)
+    first = traj.segments[0]
+    back = (abs(j0) - lim.jmax) / lim.smax  # the least time any snap-limited path needs
+    assert first.snap == -math.copysign(lim.smax, j0)
+    assert first.duration >= back * (1.0 - REL)
+    for k in range(GRID + 1):
+        t = back + (traj.duration - back) * k / GRID
+        assert abs(traj.sample(t)[3]) <= lim.jmax * (1.0 + REL)
 
 
 def test_bad_input_names_the_field() -> None:

@@ -6,15 +6,22 @@ where the target lies ahead of the planned stop:
 
 * free: ``(a0, j0) -> (c1, 0)`` in minimum time, a hold at c1 when ``|c1| = â``, then the
   velocity-level stop of :mod:`dmcd.trajectory.stop` from there (a second level c2 fixed
-  by "v ends at 0"); c1 is fixed by "x ends at x1": one bracketed 1-D root;
+  by "v ends at 0", in closed forms); c1 is fixed by "x ends at x1". x(c1) is not
+  monotone (it dips sharply where c1 passes a_ext, the rise turning from a trough to a
+  peak), so every root between the knots ±â, 0 and a_ext is solved;
+* notch: with the jerk already taking a down, a notch ``+d̂ τ, -d̂ τ`` back to it delays
+  the fall, then the stop (what the free family's saddle at c1 would do, faster);
 * cruise: the velocity-level move to ``(v̂, 0, 0)``, a cruise, and the rest-to-rest
   deceleration from v̂ (optimal whenever the cruise exists);
-* touching: as free, but the fall from c1 reaches ``a = 0`` exactly at ``v = v̂`` with a
-  jerk ``-jm`` (a kink), then the stop from ``(v̂, 0, -jm)``;
-* the planned stop followed by the rest-to-rest move (always feasible).
+* touching, when the free root passes v̂: the fall from c1 reaches ``a = 0`` exactly at
+  ``v = v̂`` with a jerk ``-jm`` (a kink), then the stop from ``(v̂, 0, -jm)``; one root
+  in jm (jm = 0 is the cruise family without cruise);
+* the planned stop followed by the rest-to-rest move (always feasible), used only when
+  no family verifies.
 
 Every candidate is integrated, its bounds checked at its analytic extrema and its end at
-rest on the target checked; the fastest that passes is returned.
+rest on the target checked; the fastest that passes is returned. Held against the LP
+bound from the state in tests/test_from_state_lp.py (within 0.5 %).
 """
 
 from __future__ import annotations
@@ -54,15 +61,20 @@ def plan_from_state(state: State, x1: float, limits: Limits) -> Trajectory:
     * ``|s| <= smax``; ``|j| <= max(jmax, |j0|)``: a jerk beyond jmax is first brought
       back at full snap;
     * ``|a| <= max(amax, |a0|, |a_ext|)``: an acceleration beyond amax is brought back by
-      the minimum-time (a, j) -> (c, 0) with ``|c| <= amax``;
+      a minimum-time (a, j) -> (c, 0) with ``|c| <= amax`` (from beyond the bounds the
+      notch family, which delays that, is not used);
     * ``|v| <= max(vmax, max |v| over stage 1)`` (stage 1: (a, j) to (0, 0) in minimum
       time, as for ``plan_stop``); a speed beyond vmax is brought back by the
-      velocity-level minimum-time move to vmax;
+      velocity-level minimum-time move to vmax when the target leaves room for a cruise,
+      else within that bound;
     * so from any state within the bounds whose stage 1 stays within vmax (every state of
-      a planned move, and every state of such a plan), the plan is within all four bounds;
-    * duration: never longer than ``plan_stop`` then ``plan`` to ``x1``.
+      a planned move, and every state of such a plan), the plan is within all four bounds
+      (the limits are tried first; the wider bounds only when no family meets them);
+    * duration (tested, not proved): never longer than ``plan_stop`` then ``plan``.
 
-    Every returned plan has been checked against these bounds at its analytic extrema.
+    Every returned family plan has been checked against these bounds at its analytic
+    extrema; the stop-then-go fallback carries plan_stop's and plan's own guarantees.
+    Cost: pure Python floats, about 0.5 ms median (``python -m tests.test_from_state``).
     Raises PlanningError naming the field for bad input, and when the numbers leave the
     range where a float plan is exact.
     """
@@ -348,7 +360,8 @@ def _fastest(start: State, x1: float, lim: Limits) -> Trajectory | None:
         def resid(p: float) -> float:
             return (fr.free(p)[1] - fr.dist) / scale
 
-        if fr.j < 0.0:
+        inside = abs(v0) <= lim.vmax and abs(a0) <= lim.amax and abs(j0) <= lim.jmax
+        if fr.j < 0.0 and inside:
             tau_hi = -fr.j / fr.smax
             x_hi = fr.notch(tau_hi)[1]
             if fr.dist <= x_hi:
