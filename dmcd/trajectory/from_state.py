@@ -307,6 +307,41 @@ def _vstop_level(v: float, c1: float, lim: Limits) -> Plan:
     return out
 
 
+def _solve(
+    f: Callable[[float], float], lo: float, hi: float, f_lo: float, f_hi: float, tol: float
+) -> float:
+    """x in [lo, hi] with |f(x)| <= tol, given f(lo) < 0 <= f(hi): Illinois false position
+    with a bisection whenever three steps have not halved the bracket (x(c1) is nearly flat
+    over most of a bracket and steep at one end, where false position alone creeps)."""
+    if f_hi <= tol:
+        return hi
+    side = 0
+    width = hi - lo
+    for it in range(200):
+        if hi - lo <= 4e-16 * max(abs(lo), abs(hi)):
+            break
+        if it % 3 == 0:
+            bisect = hi - lo > 0.5 * width
+            width = hi - lo
+        else:
+            bisect = False
+        x = 0.5 * (lo + hi) if bisect else lo + (hi - lo) * (-f_lo / (f_hi - f_lo))
+        if not lo < x < hi:
+            x = 0.5 * (lo + hi)
+        fx = f(x)
+        if abs(fx) <= tol:
+            return x
+        if fx < 0.0:
+            if side == -1:
+                f_hi *= 0.5
+            lo, f_lo, side = x, fx, -1
+        else:
+            if side == 1:
+                f_lo *= 0.5
+            hi, f_hi, side = x, fx, 1
+    return lo if -f_lo < f_hi else hi
+
+
 def _all_roots(f: Callable[[float], float], fr: _Frame, tol: float) -> list[float]:
     """Every root of f found between knots: ±amax, 0 and a_ext (where the rise turns from
     a trough to a peak and x dips sharply), widened by holds at the ends."""
@@ -333,9 +368,9 @@ def _all_roots(f: Callable[[float], float], fr: _Frame, tol: float) -> list[floa
         zip(knots, vals, strict=True), zip(knots[1:], vals[1:], strict=True), strict=False
     ):
         if ra < 0.0 <= rb:
-            roots.append(_root(f, pa, pb, ra, rb, tol))
+            roots.append(_solve(f, pa, pb, ra, rb, tol))
         elif rb < 0.0 <= ra:
-            roots.append(_root(lambda q: -f(q), pa, pb, -ra, -rb, tol))
+            roots.append(_solve(lambda q: -f(q), pa, pb, -ra, -rb, tol))
     return roots
 
 
@@ -371,7 +406,7 @@ def _fastest(start: State, x1: float, lim: Limits) -> Trajectory | None:
 
                 r_lo = resid_n(0.0)
                 if r_lo < 0.0:
-                    tau = _root(resid_n, 0.0, tau_hi, r_lo, (x_hi - fr.dist) / scale, tol)
+                    tau = _solve(resid_n, 0.0, tau_hi, r_lo, (x_hi - fr.dist) / scale, tol)
                     cands.append(fr.pre + fr.notch(tau)[0])
         touched = False
         for p in _all_roots(resid, fr, tol):
@@ -409,7 +444,7 @@ def _solve_touch(fr: _Frame, scale: float, tol: float) -> Plan | None:
     if not (r_lo < 0.0 <= r_hi):
         return None
     # X falls as jm grows: root of -resid, increasing in jm
-    jm = _root(lambda q: -resid(q), 0.0, jm_top, -r_hi, -r_lo, tol)
+    jm = _solve(lambda q: -resid(q), 0.0, jm_top, -r_hi, -r_lo, tol)
     got = fr.touch(jm)
     return None if got is None else got[0]
 
