@@ -1,7 +1,7 @@
 """plan_from_state: the time-optimal move from any state to rest at a target.
 
 All hypothesis tests are derandomised (the suite is deterministic); their max_examples sum
-to 2600. Limits span six decades (1e-3..1e3 times the reference cart's). States are taken
+to 2800. Limits span six decades (1e-3..1e3 times the reference cart's). States are taken
 on planned moves, on planned stops, on plans of plan_from_state itself, and beyond the
 bounds (a move at higher limits, planned from with lower ones).
 
@@ -19,6 +19,7 @@ import time
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
+import dmcd.trajectory.from_state as from_state
 from dmcd.errors import PlanningError
 from dmcd.trajectory import Limits, State, Trajectory, plan, plan_from_state, plan_stop
 from tests.test_stop import stage1, v_range
@@ -257,6 +258,17 @@ def test_a_jerk_beyond_the_bound_comes_back_at_full_snap(case: tuple[State, floa
     for k in range(GRID + 1):
         t = back + (traj.duration - back) * k / GRID
         assert abs(traj.sample(t)[3]) <= lim.jmax * (1.0 + REL)
+
+
+@_settings(200)
+@given(move_states())
+@example(((0.0, 5.5e-301, 5.2e-201, 3.2e-101), 0.05, CART))  # motion below float resolution
+def test_the_fallback_is_a_plan_too(case: tuple[State, float, Limits]) -> None:
+    """Stop-then-go, returned when no family verifies, keeps the same promises."""
+    state, x1, lim = case
+    if state[1:] == (0.0, 0.0, 0.0):
+        return
+    check_plan(from_state._stop_then_go(state, x1, lim), state, x1, lim.as_tuple())
 
 
 def test_bad_input_names_the_field() -> None:

@@ -108,13 +108,15 @@ def _stop_then_go(start: State, x1: float, limits: Limits) -> Trajectory:
     """The always-feasible plan: the planned stop, then the rest-to-rest move."""
     stop = plan_stop(start, limits)
     move = plan(stop.end[0], x1, limits)
+    if not stop.segments:
+        # motion below float resolution: the move itself, integrated from the exact state
+        pieces = [(seg.snap, seg.duration) for seg in move.segments]
+        return Trajectory.from_pieces(PROFILE, start, pieces, end=(x1, 0.0, 0.0, 0.0))
     segs = list(stop.segments)
     t = stop.duration
     for seg in move.segments:
         segs.append(Segment(t, seg.duration, seg.snap, seg.x0, seg.v0, seg.a0, seg.j0))
         t += seg.duration
-    if not segs:
-        return Trajectory(PROFILE, (), start, (x1, 0.0, 0.0, 0.0))
     return Trajectory(PROFILE, segs, start, (x1, 0.0, 0.0, 0.0))
 
 
