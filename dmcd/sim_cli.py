@@ -119,22 +119,35 @@ def run_sim_drives(args: argparse.Namespace) -> int:
     heartbeat_lost_seen = False
     torque_zero_seen = False
     try:
+        def take(msg: can.Message) -> bool:
+            """Process one of the master's frames at its kernel stamp; True: SYNC/heartbeat."""
+            nonlocal last_frame_wall, last_heartbeat_wall
+            syncs = sim.clock.syncs
+            now_s[0] = msg.timestamp
+            sim.handle(msg)
+            last_frame_wall = msg.timestamp  # every frame here is the master's: ours are
+            if msg.arbitration_id == master_heartbeat_cob:  # filtered out by the bus
+                last_heartbeat_wall = msg.timestamp
+            return sim.clock.syncs != syncs or msg.arbitration_id == master_heartbeat_cob
+
         while not stop:
             msg = bus.recv(timeout=period)
             now = time.monotonic()
-            if msg is not None:
-                syncs = sim.clock.syncs
-                now_s[0] = msg.timestamp
-                sim.handle(msg)
-                last_frame_wall = msg.timestamp  # every frame here is the master's: ours are
-                if msg.arbitration_id == master_heartbeat_cob:  # filtered out by the bus
-                    last_heartbeat_wall = msg.timestamp
-                if sim.clock.syncs != syncs or msg.arbitration_id == master_heartbeat_cob:
-                    next_idle = now + 2 * period
-            if now >= next_idle:  # the master is silent: time goes on by the wall clock
-                now_s[0] = time.time()
-                sim.idle_tick()  # the periods elapsed up to now
-                next_idle = now + period
+            if msg is not None and take(msg):
+                next_idle = now + 2 * period
+            if now >= next_idle:
+                # this process itself may have been descheduled: the frames that queued
+                # meanwhile come first, each at its own stamp (with their RPDOs' torques),
+                # before the wall clock says the master went silent
+                alive = False
+                while (queued := bus.recv(timeout=0.0)) is not None:
+                    alive = take(queued) or alive
+                if alive:
+                    next_idle = time.monotonic() + 2 * period
+                else:  # the master is silent: time goes on by the wall clock
+                    now_s[0] = time.time()
+                    sim.idle_tick()  # the periods elapsed up to now
+                    next_idle = now + period
             while sent_emcy:
                 wall, node, data = sent_emcy.pop(0)
                 emit("emcy", node=node, code=int.from_bytes(data[:2], "little"),
