@@ -139,14 +139,17 @@ def run_sim_drives(args: argparse.Namespace) -> int:
                 # this process itself may have been descheduled: the frames that queued
                 # meanwhile come first, each at its own stamp (with their RPDOs' torques),
                 # before the wall clock says the master went silent
+                # (the wall time first: a frame stamped before it is already queued, so
+                # no SYNC is latched after the plant was moved on past its stamp)
+                wall = time.time()
                 alive = False
                 while (queued := bus.recv(timeout=0.0)) is not None:
                     alive = take(queued) or alive
                 if alive:
                     next_idle = time.monotonic() + 2 * period
                 else:  # the master is silent: time goes on by the wall clock
-                    now_s[0] = time.time()
-                    sim.idle_tick()  # the periods elapsed up to now
+                    now_s[0] = wall
+                    sim.idle_tick()  # the periods elapsed up to then
                     next_idle = now + period
             while sent_emcy:
                 wall, node, data = sent_emcy.pop(0)
