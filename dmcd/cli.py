@@ -19,7 +19,7 @@ from typing import Any
 
 from dmcd import __version__, plotting
 from dmcd.errors import ConfigError, DmcdError, PlanningError
-from dmcd.trajectory import PROFILES, Limits, Trajectory, plan
+from dmcd.trajectory import PROFILES, Limits, Trajectory, plan, plan_from_state
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
@@ -33,6 +33,10 @@ FIG3 = {"x0": 0.05, "x1": 0.10, "vmax": 0.04, "amax": 0.02, "jmax": 0.03, "smax"
 """The seed's Figure 3 move in SI (docs/model.md §3, §6): the defaults of ``dmcd plan``."""
 
 OPTION_OF_FIELD = {
+    "state.x": "--from",
+    "state.v": "--v0",
+    "state.a": "--a0",
+    "state.j": "--j0",
     "x0": "--from",
     "x1": "--to",
     "vmax": "--vmax",
@@ -75,7 +79,7 @@ def sample_count(text: str) -> int:
 
 def option_message(error: PlanningError) -> str:
     """A planner error's message with its field names replaced by the CLI options."""
-    pattern = r"\b(" + "|".join(OPTION_OF_FIELD) + r")\b"
+    pattern = r"\b(" + "|".join(re.escape(field) for field in OPTION_OF_FIELD) + r")\b"
     return re.sub(pattern, lambda m: OPTION_OF_FIELD[m.group(1)], str(error))
 
 
@@ -83,10 +87,11 @@ def add_plan_parser(commands: Any) -> None:
     """Register ``dmcd plan``."""
     p = commands.add_parser(
         "plan",
-        help="plan a rest-to-rest move and print, save or plot it",
+        help="plan a move to rest (from rest or a moving state) and print, save or plot it",
         description=(
-            "Plan a rest-to-rest move of the cart under velocity, acceleration, jerk and "
-            "snap bounds (SI units). The defaults are the seed's Figure 3 move."
+            "Plan a move of the cart to rest at --to under velocity, acceleration, jerk and "
+            "snap bounds (SI units), from rest or from a moving state (--v0, --a0, --j0). "
+            "The defaults are the seed's Figure 3 move."
         ),
     )
     # argparse (3.11) reads "-1e-3" as an option, not a number: widen its number pattern
@@ -108,6 +113,22 @@ def add_plan_parser(commands: Any) -> None:
             default=FIG3[field],
             metavar="X" if field in ("x0", "x1") else "V",
             help=f"{label} in {unit} (default {FIG3[field]:g})",
+        )
+    start = p.add_argument_group(
+        "moving start (SI units; default 0: from rest; needs --profile optimal)"
+    )
+    for option, unit, label in (
+        ("--v0", "m/s", "start velocity"),
+        ("--a0", "m/s^2", "start acceleration"),
+        ("--j0", "m/s^3", "start jerk"),
+    ):
+        start.add_argument(
+            option,
+            dest=option[2:],
+            type=finite_float,
+            default=0.0,
+            metavar="V",
+            help=f"{label} in {unit}, finite (default 0)",
         )
     p.add_argument(
         "--profile",
@@ -224,9 +245,10 @@ def peaks(traj: Trajectory) -> tuple[float, float, float, float]:
 
 
 def plan_json(traj: Trajectory, n: int | None) -> str:
-    """The ``--json`` document: profile, duration, segments and optional samples."""
+    """The ``--json`` document: profile, start state, duration, segments, optional samples."""
     doc: dict[str, Any] = {
         "profile": traj.profile,
+        "start": [c + 0.0 for c in traj.start],  # [x0, v0, a0, j0]; + 0.0: no -0.0
         "duration": traj.duration,
         "segments": [  # snap + 0.0 prints -0.0 as 0.0
             {"t0": seg.t0, "duration": seg.duration, "snap": seg.snap + 0.0}
@@ -241,8 +263,11 @@ def plan_json(traj: Trajectory, n: int | None) -> str:
 def plan_summary(traj: Trajectory, limits: Limits, seed: Trajectory | None) -> str:
     """A few lines for people: the move, its duration, and the peaks against the bounds."""
     x0, x1 = traj.start[0], traj.end[0]
-    lines = [
-        f"profile   {traj.profile}",
+    _x, v0, a0, j0 = traj.start
+    lines = [f"profile   {traj.profile}"]
+    if v0 != 0.0 or a0 != 0.0 or j0 != 0.0:
+        lines.append(f"start     moving: x {x0:g} m, v {v0:g} m/s, a {a0:g} m/s^2, j {j0:g} m/s^3")
+    lines += [
         f"move      {x0:g} m -> {x1:g} m (distance {x1 - x0:g} m)",
         f"duration  {traj.duration:.6f} s in {len(traj.segments)} segments",
     ]
@@ -287,10 +312,27 @@ def run_plan(args: argparse.Namespace) -> int:
     check_output("--plot", args.plot, PLOT_SUFFIXES)
     if args.plot is not None:
         plotting.require_matplotlib()
+    moving = args.v0 != 0.0 or args.a0 != 0.0 or args.j0 != 0.0
+    if moving and args.profile == "seed":
+        raise ConfigError(
+            "--profile seed plans rest to rest only: it cannot start from a moving state "
+            f"(--v0 {args.v0:g} --a0 {args.a0:g} --j0 {args.j0:g}); use --profile optimal "
+            "or leave --v0, --a0 and --j0 at 0"
+        )
     try:
         limits = Limits(args.vmax, args.amax, args.jmax, args.smax)
-        traj = plan(args.x0, args.x1, limits, profile=args.profile)
-        seed = plan(args.x0, args.x1, limits, profile="seed") if args.profile == "optimal" else None
+        seed: Trajectory | None
+        if moving:
+            # from rest `plan` stays the planner, so from-rest output is unchanged
+            traj = plan_from_state((args.x0, args.v0, args.a0, args.j0), args.x1, limits)
+            seed = None
+        else:
+            traj = plan(args.x0, args.x1, limits, profile=args.profile)
+            seed = (
+                plan(args.x0, args.x1, limits, profile="seed")
+                if args.profile == "optimal"
+                else None
+            )
     except PlanningError as exc:
         raise ConfigError(option_message(exc)) from exc
     if args.csv is not None:

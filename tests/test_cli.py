@@ -16,7 +16,7 @@ import pytest
 
 import dmcd
 from dmcd import cli, ctl
-from dmcd.trajectory import Limits, plan
+from dmcd.trajectory import Limits, plan, plan_from_state
 
 FIG3_LIMITS = Limits(0.04, 0.02, 0.03, 0.1)
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -44,7 +44,8 @@ def test_json_defaults_are_the_figure3_move(
 ) -> None:
     doc = plan_json(capsys, "--profile", profile)
     expected = plan(0.05, 0.10, FIG3_LIMITS, profile=profile)
-    assert set(doc) == {"profile", "duration", "segments"}
+    assert set(doc) == {"profile", "start", "duration", "segments"}
+    assert doc["start"] == [0.05, 0.0, 0.0, 0.0]
     assert doc["profile"] == profile
     assert doc["duration"] == expected.duration
     assert len(doc["segments"]) == len(expected.segments)
@@ -106,6 +107,10 @@ def test_summary_peaks_are_exact() -> None:
         (["--profile", "fastest"], "--profile"),
         (["--samples", "1"], "--samples"),
         (["--samples", "2.5"], "--samples"),
+        (["--v0", "nan"], "--v0"),
+        (["--a0", "inf"], "--a0"),
+        (["--j0", "-inf"], "--j0"),
+        (["--v0", "fast"], "--v0"),
     ],
 )
 def test_bad_arguments_exit_2_naming_the_option(
@@ -216,3 +221,69 @@ def test_negative_numbers_in_scientific_notation_are_values(
     doc = json.loads(capsys.readouterr().out)
     want = plan(-1e-3, -5e-2, Limits(0.04, 0.02, 0.03, 0.1)).duration
     assert doc["duration"] == want
+
+
+def test_json_start_is_the_state_and_from_rest_is_unchanged(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    doc = plan_json(capsys)
+    assert doc["start"] == [0.05, 0.0, 0.0, 0.0]
+    assert doc["duration"] == plan(0.05, 0.10, FIG3_LIMITS).duration  # still `plan`
+    moving = plan_json(capsys, "--v0", "0.02", "--a0", "-0.01", "--j0", "0.005")
+    assert moving["start"] == [0.05, 0.02, -0.01, 0.005]
+    want = plan_from_state((0.05, 0.02, -0.01, 0.005), 0.10, FIG3_LIMITS)
+    assert moving["duration"] == want.duration
+    assert len(moving["segments"]) == len(want.segments)
+
+
+def test_summary_says_the_move_starts_moving(capsys: pytest.CaptureFixture[str]) -> None:
+    status, out, _ = run(capsys, "plan", "--v0", "0.02", "--a0", "0.01")
+    assert status == 0
+    assert "start     moving: x 0.05 m, v 0.02 m/s, a 0.01 m/s^2, j 0 m/s^3" in out
+    assert "seed" not in out  # the seed is rest to rest: no comparison from a moving state
+    status, out, _ = run(capsys, "plan")
+    assert status == 0 and "moving" not in out
+
+
+def test_subprocess_moving_start_is_continuous_at_zero() -> None:
+    argv = ("--from", "0.02", "--to", "-0.03", "--v0", "0.03", "--a0", "0.015", "--j0", "-0.02")
+    done = python_m_dmcd("plan", *argv, "--json", "--samples", "50")
+    assert done.returncode == 0, done.stderr
+    doc = json.loads(done.stdout)
+    assert doc["start"] == [0.02, 0.03, 0.015, -0.02]
+    first, last = doc["samples"][0], doc["samples"][-1]
+    assert first == [0.0, 0.02, 0.03, 0.015, -0.02]  # the reference starts at the state
+    assert last[0] == doc["duration"]
+    assert last[1:] == [-0.03, 0.0, 0.0, 0.0]
+    # and leaves it smoothly: the next sample is the state's Taylor cubic up to the snap term
+    t, x = doc["samples"][1][:2]
+    cubic = 0.02 + t * (0.03 + t * (0.015 / 2.0 - t * 0.02 / 6.0))
+    assert abs(x - cubic) <= 0.1 * t**4 / 24.0 * (1.0 + 1e-9)  # |s| <= smax = 0.1 (default)
+
+
+def test_subprocess_seed_from_a_moving_state_is_refused() -> None:
+    done = python_m_dmcd("plan", "--profile", "seed", "--v0", "0.01")
+    assert done.returncode == 2
+    assert done.stdout == ""
+    assert "--profile seed plans rest to rest only" in done.stderr
+    assert "--v0" in done.stderr and "--a0" in done.stderr and "--j0" in done.stderr
+    # from rest (all three 0) seed still plans
+    assert python_m_dmcd("plan", "--profile", "seed", "--v0", "0").returncode == 0
+
+
+def test_subprocess_bad_start_values_name_the_option() -> None:
+    for option, value in (("--v0", "nan"), ("--j0", "inf")):
+        done = python_m_dmcd("plan", option, value)
+        assert done.returncode == 2
+        assert f"argument {option}: expected a finite number" in done.stderr
+
+
+def test_csv_and_plot_from_a_moving_state(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    path = tmp_path / "moving.csv"
+    status, _, err = run(capsys, "plan", "--v0", "0.02", "--csv", str(path), "--samples", "3")
+    assert status == 0, err
+    rows = path.read_text().splitlines()
+    assert rows[0] == "t,x,v,a,j,s"
+    assert [float(f) for f in rows[1].split(",")[:5]] == [0.0, 0.05, 0.02, 0.0, 0.0]
