@@ -7,9 +7,18 @@ timing, then — in what is left of the period — service the socket, answer wa
 send telemetry. On SIGTERM or SIGINT: a move or track in progress ends with a planned
 stop within the limits, then the drives are disabled and stopped; exit 0.
 
-Motion is one of ``hold``, ``move`` (a planned step), ``track`` (a reference function,
-checked every cycle by a :class:`TrackGuard`) and ``stop`` (a planned stop from whatever
-state the reference was in); ``status`` reports it, with why the last motion was cut short.
+Motion is one of ``hold``, ``move`` (a planned step), ``jog`` (to a velocity, held),
+``track`` (a reference function, checked every cycle by a :class:`TrackGuard`), ``stop``
+(a planned stop from whatever state the reference was in) and ``quickstop``; ``status``
+reports it, with why the last motion was cut short.
+
+Switching while moving (a retarget, a jog, a re-plan under new limits): the new plan
+starts from the running reference's exact state at the cycle in which it takes effect
+(the next one), so x, v, a and j are continuous across the switch. It is planned inline,
+between cycles, when its budget (:data:`PLAN_BUDGET_NS`) fits in what is left of the
+service window; else it is queued and planned first thing after the next cycle (where a
+window has the most spare time), for the state of the cycle after that: either way the
+state is the one predicted for the switching cycle, and no deadline pays for a plan.
 """
 
 from __future__ import annotations
@@ -20,8 +29,9 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import can
 import structlog
@@ -42,10 +52,13 @@ from dmcd.server import protocol
 from dmcd.server.protocol import Request, RpcError
 from dmcd.server.sdnotify import Notifier
 from dmcd.server.socket_server import DEFERRED, Client, SocketServer
-from dmcd.trajectory import Limits, plan, plan_stop
+from dmcd.trajectory import Limits, Trajectory, plan, plan_from_state, plan_stop
+from dmcd.trajectory.extent import SoftLimitExcursion, check_trajectory_inside
+from dmcd.trajectory.jog import JogReference, plan_jog
 from dmcd.trajectory.track import START_VELOCITY_TOLERANCE_M_S, TrackGuard, plan_track
 
 log = structlog.get_logger("dmcd.daemon")
+P = TypeVar("P", Trajectory, JogReference)
 
 SERVICE_MARGIN_NS = 150_000
 """Socket work stops this long before the next deadline."""
@@ -59,6 +72,11 @@ stay due and are served first in the next cycle, so many clients lower their rat
 the cycle's."""
 GIL_SWITCH_INTERVAL_S = 2e-4
 """While serving: how long another Python thread may keep the GIL from a waiting cycle."""
+PLAN_BUDGET_NS = {"move": 400_000, "jog": 900_000, "set_limits": 900_000}
+"""What a plan may take (the from-state plan with its soft-limit check; a jog's stop
+search): a planning request runs inline only when this much is left of the window."""
+PLANNING = frozenset(PLAN_BUDGET_NS)
+LIMIT_UNITS = {"vmax": "m/s", "amax": "m/s^2", "jmax": "m/s^3", "smax": "m/s^4"}
 WATCHDOG_MAX_SKIPPED_SHARE = 0.5
 """WATCHDOG=1 is withheld when more than this share of the deadlines since the last one
 were skipped: the cycle no longer keeps its period."""
@@ -70,6 +88,15 @@ def default_socket_path() -> str:
     from dmcd.ctl import default_socket
 
     return os.environ.get("DMCD_SOCKET") or default_socket()
+
+
+@dataclass
+class Pending:
+    """A planning request put off to the start of the next window."""
+
+    client: Client
+    request: Request
+    params: dict[str, Any]
 
 
 @dataclass
@@ -102,6 +129,13 @@ class Daemon:
         self.motion = "hold"
         self.track_guard: TrackGuard | None = None
         self.track_end_s = math.inf
+        self.jog: JogReference | None = None  # the running jog (motion "jog")
+        self.jog_stop_s = math.inf  # when the running jog's own planned stop begins
+        self.service_until_ns: int | None = None  # the window's end while serving requests
+        self.pending: list[Pending] = []  # planning requests put off to the next window
+        self.plans_deferred = 0
+        self.cycle_k = 0  # the clock's deadline number of the last cycle
+        self.limits: Limits = config.move.limits()  # in force: set_limits lowers them
         self.stop_reason: str | None = None
         self.exit_stop_planned = False
         self.homed = config.daemon.homed_at_start  # the coordinate is known (set_position)
@@ -315,8 +349,11 @@ class Daemon:
         if motion != "hold":
             if not self.moving:
                 self.motion = "hold"
+                self.jog = None
             elif motion == "track":
                 self._guard_track(t)
+            elif motion == "jog" and t >= self.jog_stop_s:
+                self._jog_stopping(t)
         if self._settled():
             if self.settled_since is None:
                 self.settled_since = t
@@ -370,6 +407,7 @@ class Daemon:
         until ``service_until_ns`` (time.monotonic_ns). Returns the cycle's time (s)."""
         t = timing.k * self.period
         self.t_s = t
+        self.cycle_k = timing.k
         self.last_jitter_ns = timing.jitter_ns
         started = time.monotonic_ns()
         try:
@@ -385,6 +423,9 @@ class Daemon:
             self._after_cycle(t)
         except Exception as exc:  # the planner, a fault reaction, the telemetry: a fault
             self._internal(exc, "between cycles", False)
+        if self.pending:
+            self._run_pending()
+        self.service_until_ns = service_until_ns
         try:
             self.server.service(service_until_ns)
         except Exception:  # a bug in the command server: the cycle and recorder go on
@@ -392,6 +433,8 @@ class Daemon:
             if self.server_errors <= 10 or self.server_errors % 1000 == 0:
                 log.exception("command server failed; the cycle goes on",
                               errors=self.server_errors)  # fmt: skip
+        finally:
+            self.service_until_ns = None
         if self.recorder.busy:  # a flight recording is written in what is left
             self.recorder.step(service_until_ns)
         return t
@@ -477,13 +520,14 @@ class Daemon:
         if ref is None or not self.moving:
             return {"stopped": True, "position": loop.target_m, "duration": 0.0}
         state = ref.sample(t0 - loop.ref_t0_s)
-        traj = plan_stop(state, limits or self.config.move.limits())
+        traj = plan_stop(state, limits or self.limits)
         remaining = loop.ref_end_s - t0
-        if self.motion in ("move", "stop", "quickstop") and remaining <= traj.duration:
+        if self.motion in ("move", "jog", "stop", "quickstop") and remaining <= traj.duration:
             return {"stopped": False, "position": loop.target_m, "duration": max(remaining, 0.0)}
         loop.follow(traj, t0, traj.duration, traj.end[0])
         self.motion = motion
         self.track_guard = None
+        self.jog = None
         self.stop_reason = reason
         return {"stopped": False, "position": traj.end[0], "duration": traj.duration}
 
@@ -515,6 +559,10 @@ class Daemon:
         handler = getattr(self, "_rpc_" + request.method)
         if request.method != "status":
             self.status_k = -1  # a command may change what status says: build it afresh
+        if request.method in PLANNING and self._no_time_for(request.method):
+            self.pending.append(Pending(client, request, params))
+            self.plans_deferred += 1
+            return DEFERRED
         if request.method == "wait":
             return handler(client, request, params)
         if request.method in ("subscribe", "unsubscribe"):
@@ -554,10 +602,6 @@ class Daemon:
     def _rpc_move(self, p: dict[str, Any]) -> Any:
         self._require_enabled()
         self._require_homed()
-        if self.moving:
-            raise RpcError(
-                protocol.BUSY, "a move is running; wait for it (retargeting comes later)"
-            )
         d = self.config.daemon
         x1 = p["position"]
         if not d.soft_min_m <= x1 <= d.soft_max_m:
@@ -566,34 +610,176 @@ class Daemon:
                 f"position {x1} m is outside the soft limits [{d.soft_min_m}, {d.soft_max_m}] m",
             )
         limits = self._move_limits(p)
+        t0 = self.t_s + self.period
+        if self.moving:  # a retarget from the running reference's state at t0
+            state = self._state_at(t0, "move")
+            traj = self._plan_inside(lambda: plan_from_state(state, x1, limits))
+            self._switch(traj, t0, traj.duration, x1, "move")
+            return {"from": state[0], "to": x1, "duration": traj.duration, "start": t0,
+                    "retargeted": True}  # fmt: skip
         m = self.config.move
         x0 = self.loop.target_m
         try:
             traj = plan(x0, x1, limits, m.profile)
         except ValueError as exc:
             raise RpcError(protocol.INVALID_PARAMS, str(exc)) from exc
-        t0 = self.t_s + self.period
-        self.loop.follow(traj, t0, traj.duration, x1)
-        self.motion = "move"
-        self.stop_reason = None
+        self._switch(traj, t0, traj.duration, x1, "move")
         return {"from": x0, "to": x1, "duration": traj.duration, "start": t0}
 
-    def _move_limits(self, p: dict[str, Any]) -> Limits:
-        """A move's limits: the configuration's, or lower ones the request gives. A limit
-        above the configuration's is refused (−32602, naming the configured maximum),
-        never clipped: the client learns that its move would not run as asked."""
+    def _rpc_jog(self, p: dict[str, Any]) -> Any:
+        self._require_enabled()
+        self._require_homed()
+        limits = self._move_limits(p)
+        v1 = p["velocity"]
+        if abs(v1) > limits.vmax:
+            raise RpcError(
+                protocol.INVALID_PARAMS,
+                f"params.velocity must be in [-{limits.vmax:g}, {limits.vmax:g}] m/s (the vmax "
+                f"in force), got {v1}",
+                {"field": "params.velocity", "min": -limits.vmax, "max": limits.vmax},
+            )
+        t0 = self.t_s + self.period
+        moving = self.moving
+        state = self._state_at(t0, "jog") if moving else (self.loop.target_m, 0.0, 0.0, 0.0)
+        jog = self._start_jog(state, v1, limits, t0)
+        return {"velocity": v1, "start": t0, "ramp": jog.t_cruise_s,
+                "stop_at": t0 + jog.stop_at_s if jog.stop is not None else None,
+                "stop_position": jog.end_position, "retargeted": moving}  # fmt: skip
+
+    def _start_jog(self, state: tuple[float, float, float, float], v1: float, limits: Limits,
+                   t0: float) -> JogReference:  # fmt: skip
+        d = self.config.daemon
+        jog = self._plan_inside(
+            lambda: plan_jog(state, v1, limits, d.soft_min_m, d.soft_max_m, self.period)
+        )
+        self._switch(jog, t0, jog.duration, jog.end_position, "jog")
+        self.jog = jog
+        self.jog_stop_s = t0 + jog.stop_at_s
+        return jog
+
+    def _jog_stopping(self, t: float) -> None:
+        """The jog's own planned stop has begun (planned with the jog): say so."""
+        d = self.config.daemon
+        jog = self.jog
+        assert jog is not None
+        bound = f"soft_max {d.soft_max_m:g} m" if jog.v1 > 0.0 else f"soft_min {d.soft_min_m:g} m"
+        self.motion = "stop"
+        self.jog = None
+        self.stop_reason = (f"jog: the planned stop that rests at {jog.end_position:.6f} m, "
+                            f"inside {bound}")  # fmt: skip
+        log.info("jog ends with its planned stop inside the soft limits", t=t,
+                 velocity=jog.v1, rest=jog.end_position, bound=bound)  # fmt: skip
+
+    def _rpc_set_limits(self, p: dict[str, Any]) -> Any:
+        """The speed override: the configuration's limits lowered by the fields given."""
         m = self.config.move
-        limits = {"vmax": m.vmax, "amax": m.amax, "jmax": m.jmax, "smax": m.smax}
-        units = {"vmax": "m/s", "amax": "m/s^2", "jmax": "m/s^3", "smax": "m/s^4"}
-        for name, configured in limits.items():
+        new = self._capped(p, {"vmax": m.vmax, "amax": m.amax, "jmax": m.jmax,
+                               "smax": m.smax}, "set_limits")  # fmt: skip
+        replanned = None
+        if self.moving and self.motion in ("move", "jog") and self.state == "moving":
+            t0 = self.t_s + self.period
+            state = self._state_at(t0, "set_limits")
+            if self.motion == "move":
+                x1 = self.loop.target_m
+                traj = self._plan_inside(lambda: plan_from_state(state, x1, new))
+                self._switch(traj, t0, traj.duration, x1, "move")
+            else:
+                assert self.jog is not None
+                v1 = max(-new.vmax, min(new.vmax, self.jog.v1))
+                self._start_jog(state, v1, new, t0)
+            replanned = self.motion
+        self.limits = new
+        return {"limits": self._limits_dict(), "replanned": replanned}
+
+    def _limits_dict(self) -> dict[str, float]:
+        lim = self.limits
+        return {"vmax": lim.vmax, "amax": lim.amax, "jmax": lim.jmax, "smax": lim.smax}
+
+    def _no_time_for(self, method: str) -> bool:
+        """Inside the service window with less than the plan's budget left (outside it, a
+        direct call such as the lockstep tests', there is no window to protect)."""
+        until = self.service_until_ns
+        return until is not None and time.monotonic_ns() + PLAN_BUDGET_NS[method] > until
+
+    def _run_pending(self) -> None:
+        """The planning requests put off by the last window, right after this cycle; each
+        answered now (the client may have gone: then it is run, not answered)."""
+        pending, self.pending = self.pending, []
+        for item in pending:
+            request = item.request
+            self.status_k = -1
+            try:
+                result = getattr(self, "_rpc_" + request.method)(item.params)
+                line = protocol.response(request.id, result)
+            except RpcError as exc:
+                line = protocol.error_response(request.id, exc)
+            except Exception as exc:  # a bug: answered, never fatal to the cycle
+                line = protocol.error_response(
+                    request.id, RpcError(protocol.INTERNAL_ERROR, f"internal error: {exc!r}")
+                )
+            if not request.is_notification and item.client in self.server.clients:
+                item.client.send(line)
+
+    def _state_at(self, t0: float, method: str) -> tuple[float, float, float, float]:
+        """The running reference's state at ``t0`` (the switching cycle); BUSY in a quick
+        stop (the fault's reaction is not to be overridden)."""
+        if self.motion == "quickstop":
+            raise RpcError(protocol.BUSY, f"a quick stop is running; {method} after it")
+        loop = self.loop
+        assert loop.reference is not None
+        return loop.reference.sample(t0 - loop.ref_t0_s)
+
+    def _plan_inside(self, planner: Callable[[], P]) -> P:
+        """``planner()``'s plan, refused unless its whole path stays in the soft limits."""
+        d = self.config.daemon
+        try:
+            planned = planner()
+            if not isinstance(planned, JogReference):
+                check_trajectory_inside(planned, d.soft_min_m, d.soft_max_m)
+        except SoftLimitExcursion as exc:
+            raise RpcError(protocol.OUTSIDE_LIMITS, str(exc),
+                           {"position": exc.position_m, "limit": exc.bound}) from exc  # fmt: skip
+        except PlanningError as exc:
+            raise RpcError(protocol.INVALID_PARAMS, str(exc)) from exc
+        return planned
+
+    def _switch(self, reference: Any, t0: float, duration: float, target: float,
+                motion: str) -> None:  # fmt: skip
+        """Follow ``reference`` from the cycle at ``t0``: whatever ran is replaced (its
+        track guard and jog with it)."""
+        self.loop.follow(reference, t0, duration, target)
+        self.motion = motion
+        self.track_guard = None
+        self.track_end_s = math.inf
+        self.jog = None
+        self.jog_stop_s = math.inf
+        self.stop_reason = None
+
+    def _move_limits(self, p: dict[str, Any]) -> Limits:
+        """A move's limits: those in force (``set_limits``), or lower ones the request
+        gives. A limit above the configuration's is refused (−32602, naming the configured
+        maximum), never clipped: the client learns that its move would not run as asked;
+        one between the override and the configuration gets the override's."""
+        f = self.limits
+        asked = self._capped(p, {"vmax": f.vmax, "amax": f.amax, "jmax": f.jmax,
+                                 "smax": f.smax}, "move")  # fmt: skip
+        return Limits(min(asked.vmax, f.vmax), min(asked.amax, f.amax),
+                      min(asked.jmax, f.jmax), min(asked.smax, f.smax))  # fmt: skip
+
+    def _capped(self, p: dict[str, Any], base: dict[str, float], method: str) -> Limits:
+        """``base`` with the fields ``p`` gives, each refused above the configuration's."""
+        m = self.config.move
+        limits = dict(base)
+        for name in limits:
             asked = p[name]
             if asked is None:
                 continue
+            configured = getattr(m, name)
             if asked > configured:
                 raise RpcError(
                     protocol.INVALID_PARAMS,
-                    f"params.{name} must be at most move.{name} = {configured} {units[name]} "
-                    f"(the configuration's), got {asked}",
+                    f"params.{name} must be at most move.{name} = {configured} "
+                    f"{LIMIT_UNITS[name]} (the configuration's), got {asked}",
                     {"field": f"params.{name}", "max": configured},
                 )
             limits[name] = asked
@@ -605,7 +791,7 @@ class Daemon:
         if self.moving:
             raise RpcError(protocol.BUSY, f"a {self.motion} is running; stop it first")
         d = self.config.daemon
-        limits = self.config.move.limits()
+        limits = self.limits
         duration = p["duration"] if p["duration"] is not None else math.inf
         try:
             track = plan_track(p["signal"], p["function"], p["params"], self.loop.target_m,
@@ -803,6 +989,7 @@ class Daemon:
             "moving": self.moving,
             "motion": self.motion,
             "stop_reason": self.stop_reason,
+            "limits": self._limits_dict(),
             "settled": self.settled_since is not None,
             "homed": self._homed(),
             "fault": self._fault(),
@@ -819,6 +1006,7 @@ class Daemon:
                 "clients": len(self.server.clients),
                 "errors": self.server_errors,
                 "telemetry_deferred": self.telemetry_deferred,
+                "plans_deferred": self.plans_deferred,
             },
             "internal_errors": self.internal_errors,
             "gc": self.collector.as_dict(),
@@ -834,7 +1022,7 @@ class Daemon:
             "t": self.t_s, "x": loop.x_meas, "v": loop.v_hat, "x_ref": loop.x_ref,
             "v_ref": loop.v_ref, "a_ref": loop.a_ref, "u": loop.u_nm, "tau_a": loop.tau_a_nm,
             "tau_b": loop.tau_b_nm, "preload": loop.preload_nm, "zone": loop.zone,
-            "state": self.state, "jitter_us": self.last_jitter_ns / 1e3,
+            "state": self.state, "jitter_us": self.last_jitter_ns / 1e3, "cycle": self.cycle_k,
         })  # fmt: skip
         return values
 

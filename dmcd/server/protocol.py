@@ -29,13 +29,50 @@ Error codes (the ``error.code`` of a response; :data:`ERROR_CODES`)::
     -32601 METHOD_NOT_FOUND  no such method
     -32602 INVALID_PARAMS    unknown, missing, mistyped or out-of-range parameter
     -32603 INTERNAL_ERROR    a bug in the daemon (the request may or may not have run)
-    -32001 OUTSIDE_LIMITS    the target lies outside the configured soft limits
-    -32002 BUSY              a move or track is running (stop it first)
+    -32001 OUTSIDE_LIMITS    the target, or the path to it, lies outside the soft limits
+    -32002 BUSY              the motion cannot be changed now (a quick stop, a track
+                             for ``track``, ``set_position`` while moving)
     -32003 FAULTED           the drives are in fault: ``reset`` first
     -32004 NOT_ENABLED       the drives are disabled: ``enable`` first
     -32005 TIMEOUT           ``wait`` timed out before the condition held
     -32006 OVERLOADED        the command queue is full: retry later
     -32007 NOT_HOMED         the coordinate is unknown: ``set_position`` at the mark first
+
+Motion methods (the daemon's ``_rpc_*``; the reference is always continuous in x, v, a
+and j, and every plan starts from the reference's exact state at the cycle in which it
+takes effect, the one after the request is answered)::
+
+    move {position, vmax?, amax?, jmax?, smax?}
+        From rest: the time-optimal rest-to-rest move. While moving (a move, a jog, a
+        planned stop or a track): a retarget, planned from the state the running
+        reference has at the switch (dmcd.trajectory.plan_from_state); its result adds
+        "retargeted": true and "from" is that state's position. Refused with BUSY during
+        a quick stop, FAULTED in a fault, and OUTSIDE_LIMITS (-32001) when the new path
+        would leave the soft limits (a reversal at speed overshoots before it turns),
+        naming the excursion ("the path would reach 0.1032 m, beyond soft_max 0.1 m"):
+        the running motion then carries on untouched. Per-move limits may only lower the
+        limits in force; one above the configuration's move.* is refused (-32602).
+    jog {velocity, vmax?, amax?, jmax?, smax?}
+        A fourth-order move to the velocity (m/s, |velocity| <= the vmax in force, else
+        -32602), from rest or from the running reference's state, then held, until
+        stop, another jog or a move. It ends by itself with the planned stop that rests
+        inside the soft limits from the latest cycle: the result gives "ramp" (s to reach
+        the velocity), "stop_at" (the daemon time that stop begins, null at velocity 0)
+        and "stop_position"; when it begins, status says stop_reason "jog: ...". Status
+        shows motion "jog", then "stop".
+    set_limits {vmax?, amax?, jmax?, smax?}
+        A speed override: the limits in force become the configuration's move.*, lowered
+        by the fields given (each positive and at most the configured value, else -32602);
+        set_limits {} goes back to the configuration. New moves, jogs and planned stops
+        use the limits in force (status "limits"). A running move or jog is re-planned
+        from its state under the new limits ("replanned": "move" / "jog"; a jog's
+        velocity is clipped to the new vmax); a planned stop, a quick stop and a track are
+        not. When the re-planned path would leave the soft limits the override is refused
+        (-32001) and nothing changes.
+
+Planning never costs a deadline: a planning request (move, jog, set_limits) runs inline
+in the service window when its budget still fits before the window ends, else first thing
+after the next cycle (answered then), for the state of the cycle after that one.
 
 Every ``INVALID_PARAMS`` message names the field and what it must be, e.g.
 ``params.vmax must be a number in (0, 1e6] m/s, got -1``, and its ``data`` is
@@ -115,6 +152,7 @@ TELEMETRY_FIELDS: Mapping[str, str] = MappingProxyType(
         "zone": "backlash zone of the gain schedule",
         "state": "daemon state",
         "jitter_us": "cycle start jitter, us",
+        "cycle": "the cycle's deadline number k (t = k * period; a gap: skipped deadlines)",
     }
 )
 """The fields ``subscribe`` can stream, with their meaning and unit."""
@@ -404,6 +442,7 @@ def _num(x: float) -> str:
 RANGES: Mapping[str, Range] = MappingProxyType(
     {
         "position": Range(-1e3, 1e3, "m"),
+        "velocity": Range(-1e3, 1e3, "m/s"),
         "vmax": Range(0.0, 1e6, "m/s", low_open=True),
         "amax": Range(0.0, 1e6, "m/s^2", low_open=True),
         "jmax": Range(0.0, 1e6, "m/s^3", low_open=True),
@@ -517,6 +556,23 @@ SCHEMAS: Mapping[str, Mapping[str, Param]] = MappingProxyType(
                 "function": _choice(FUNCTIONS),
                 "params": _object_param(MAX_REFERENCE_PARAMS),
                 "duration": _number("duration", required=False),
+            }
+        ),
+        "jog": MappingProxyType(
+            {
+                "velocity": _number("velocity"),
+                "vmax": _number("vmax", required=False),
+                "amax": _number("amax", required=False),
+                "jmax": _number("jmax", required=False),
+                "smax": _number("smax", required=False),
+            }
+        ),
+        "set_limits": MappingProxyType(
+            {
+                "vmax": _number("vmax", required=False),
+                "amax": _number("amax", required=False),
+                "jmax": _number("jmax", required=False),
+                "smax": _number("smax", required=False),
             }
         ),
         "stop": _NONE,

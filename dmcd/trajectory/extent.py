@@ -9,6 +9,7 @@ floats, no allocation beyond a few small lists: it runs between two cycles.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterable
 
@@ -49,7 +50,7 @@ def segment_range(seg: Segment, length: float | None = None) -> tuple[float, flo
     x_end = _position(seg, end)
     lo, hi = min(seg.x0, x_end), max(seg.x0, x_end)
     knots = [0.0, *_acceleration_roots(seg, end), end]
-    for t_a, t_b in zip(knots, knots[1:], strict=False):
+    for t_a, t_b in itertools.pairwise(knots):
         v_a, v_b = _velocity(seg, t_a), _velocity(seg, t_b)
         if v_a == 0.0 or v_b == 0.0 or (v_a > 0.0) == (v_b > 0.0):
             # no interior sign change: x is monotone on the piece (its ends are checked,
@@ -135,8 +136,6 @@ def trajectory_range(traj: Trajectory, until_s: float = math.inf) -> tuple[float
     if until_s >= traj.duration:
         lo, hi = min(lo, traj.end[0]), max(hi, traj.end[0])
     return lo, hi
-
-
 
 
 class SoftLimitExcursion(PlanningError):

@@ -173,8 +173,9 @@ def plan_jog(
     return JogReference(transition, lo_n * period_s, best)
 
 
-def _crossing(f: Callable[[float], float], hi: float, f_lo: float, f_hi: float,
-              resolution: float) -> float:
+def _crossing(
+    f: Callable[[float], float], hi: float, f_lo: float, f_hi: float, resolution: float
+) -> float:
     """The t in [0, hi] where f crosses 0 (f(0) < 0 < f(hi)), to ``resolution`` (a cycle:
     the stop begins on one anyway): Illinois false position, the lower end returned."""
     lo, side = 0.0, 0
