@@ -5,6 +5,8 @@
     dmcctl [--socket PATH] [--timeout S] [--json] COMMAND ...
 
     move X [--vmax V] [--amax A] [--jmax J] [--smax S] [--wait] [--settle] [--wait-timeout S]
+    jog V [--vmax V] [--amax A] [--jmax J] [--smax S]
+    set-limits [--vmax V] [--amax A] [--jmax J] [--smax S]
     stop | quickstop | enable | disable | reset
     set-position X
     status
@@ -316,6 +318,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait", action="store_true", help="wait until the move is done")
     _wait_options(p, f"the planned duration + {WAIT_SLACK:g} s", " (implies --wait)")
 
+    p = add("jog", run_jog, "move at velocity V (m/s) until stop, another jog or a move; it "
+            "ends by itself with a planned stop inside the soft limits")  # fmt: skip
+    p.add_argument("velocity", metavar="V", type=in_range(RANGES["velocity"]), help="m/s")
+    _limit_options(p, "bound for this jog")
+    p = add("set-limits", run_set_limits, "speed override: the configured limits lowered "
+            "by the options given (none: back to them); re-plans a running move")  # fmt: skip
+    _limit_options(p, "the limit in force")
+
     for name, help in (
         ("stop", "stop within the limits (a planned stop)"),
         ("quickstop", "quick stop (the drives' quick-stop ramp)"),
@@ -452,6 +462,32 @@ def run_move(args: argparse.Namespace) -> int:
         default = DEFAULT_WAIT_TIMEOUT if duration is None else duration + WAIT_SLACK
         done = _wait(conn, args, default)
     emit(args, {"move": result, **done}, [status_line(done["status"])])
+    return EXIT_OK
+
+
+def _limit_options(p: argparse.ArgumentParser, what: str) -> None:
+    for name, unit in (("vmax", "m/s"), ("amax", "m/s^2"), ("jmax", "m/s^3"), ("smax", "m/s^4")):
+        p.add_argument(f"--{name}", metavar=name[0].upper(), type=in_range(RANGES[name]),
+                       help=f"{what}, {unit} (at most the daemon's configuration)")  # fmt: skip
+
+
+def _limit_params(args: argparse.Namespace) -> dict[str, float]:
+    values = {k: getattr(args, k) for k in ("vmax", "amax", "jmax", "smax")}
+    return {k: v for k, v in values.items() if v is not None}
+
+
+def run_jog(args: argparse.Namespace) -> int:
+    with connect(args) as conn:
+        result = conn.call("jog", {"velocity": args.velocity, **_limit_params(args)})
+    line = f"jog at {args.velocity * 1e3:g} mm/s: {summary(result)}"
+    emit(args, result, [line])
+    return EXIT_OK
+
+
+def run_set_limits(args: argparse.Namespace) -> int:
+    with connect(args) as conn:
+        result = conn.call("set_limits", _limit_params(args))
+    emit(args, result, [f"set-limits: {summary(result)}"])
     return EXIT_OK
 
 

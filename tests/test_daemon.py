@@ -110,7 +110,8 @@ def test_move_settles_then_sigterm_disables_and_exits_0(
         move = rpc.call("move", position=0.05)["result"]
         assert move["to"] == 0.05 and move["from"] == pytest.approx(start, abs=1e-5)
         assert 4.0 < move["duration"] < 4.5  # the Figure 3 limits over 5 cm
-        assert rpc.call("move", position=0.02)["error"]["code"] == -32002  # busy
+        # a limit above the configuration's is refused while moving too; the move goes on
+        assert rpc.call("move", position=0.05, vmax=1.0)["error"]["code"] == -32602
         rpc.sock.settimeout(40.0)
         settled = rpc.call("wait", until="settled", timeout=30)
         assert "result" in settled, settled
@@ -200,7 +201,7 @@ def test_stop_mid_move_is_a_planned_stop_short_of_the_target(
         assert not stop["stopped"] and stop["duration"] > 1.0
         assert moving["position"] < stop["position"] < start + 0.14
         assert rpc.call("status")["result"]["motion"] == "stop"
-        assert rpc.call("move", position=start)["error"]["code"] == -32002  # busy stopping
+        assert rpc.call("jog", velocity=1.0)["error"]["code"] == -32602  # above vmax
         assert "result" in rpc.call("wait", until="settled", timeout=30)
         status = rpc.call("status")["result"]
         assert status["motion"] == "hold" and status["stop_reason"] == "stop requested"

@@ -425,6 +425,22 @@ VALID: list[tuple[str, dict[str, Any], dict[str, Any]]] = [
         {"signal": "position", "function": "constant", "params": {}, "duration": 2},
         {"signal": "position", "function": "constant", "params": {}, "duration": 2.0},
     ),
+    (
+        "jog",
+        {"velocity": -0.01},
+        {"velocity": -0.01, "vmax": None, "amax": None, "jmax": None, "smax": None},
+    ),
+    (
+        "jog",
+        {"velocity": 0, "amax": 0.01},
+        {"velocity": 0.0, "vmax": None, "amax": 0.01, "jmax": None, "smax": None},
+    ),
+    ("set_limits", {}, {"vmax": None, "amax": None, "jmax": None, "smax": None}),
+    (
+        "set_limits",
+        {"vmax": 0.01, "smax": 2},
+        {"vmax": 0.01, "amax": None, "jmax": None, "smax": 2.0},
+    ),
     ("stop", {}, {}),
     ("quickstop", {}, {}),
     ("enable", {}, {}),
@@ -462,6 +478,8 @@ def test_every_method_covered() -> None:
     assert P.METHODS == (
         "move",
         "track",
+        "jog",
+        "set_limits",
         "stop",
         "quickstop",
         "enable",
@@ -500,6 +518,12 @@ INVALID: list[tuple[str, dict[str, Any], str]] = [
     ("move", {"position": 0, "amax": 2e6}, "params.amax must be a number in (0, 1e6] m/s^2"),
     ("move", {"position": 0, "jmax": False}, "params.jmax must be a number in (0, 1e6] m/s^3"),
     ("move", {"position": 0, "smax": [1]}, "params.smax must be a number in (0, 1e6] m/s^4"),
+    ("jog", {}, "params.velocity is required: a number in [-1000, 1000] m/s"),
+    ("jog", {"velocity": "1"}, 'params.velocity must be a number in [-1000, 1000] m/s, got "1"'),
+    ("jog", {"velocity": 0, "position": 1}, "params.position is not a parameter of jog"),
+    ("set_limits", {"vmax": 0}, "params.vmax must be a number in (0, 1e6] m/s, got 0"),
+    ("set_limits", {"amax": -1}, "params.amax must be a number in (0, 1e6] m/s^2, got -1"),
+    ("set_limits", {"position": 1}, "params.position is not a parameter of set_limits"),
     ("move", {"position": 0, "speed": 1}, "params.speed is not a parameter of move: its param"),
     ("track", {"function": "sine", "params": {}}, "params.signal is required: one of position"),
     (
@@ -640,7 +664,7 @@ def test_ranges_table() -> None:
     assert SIGNALS == ("position", "velocity", "acceleration")
     assert tuple(TELEMETRY_FIELDS) == (
         "t", "x", "v", "x_ref", "v_ref", "a_ref", "u", "tau_a", "tau_b",
-        "preload", "zone", "state", "jitter_us",
+        "preload", "zone", "state", "jitter_us", "cycle",
     )  # fmt: skip
 
 

@@ -104,7 +104,7 @@ def test_steps_while_moving_are_retargets_continuous_and_settle_within_3_um(
         switches.append(len(log.ref))
         log.cycles(1)
         # the first cycle of the new plan is where the old one would have been
-        k, x, v, a = log.ref[-1]
+        _k, x, v, a = log.ref[-1]
         assert (x, v, a) == predicted[:3]
         assert h.status()["motion"] == "move" and h.status()["target"] == x1
         log.cycles(after)

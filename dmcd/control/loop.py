@@ -276,6 +276,11 @@ class ControlLoop:
             pid.dt_s = dt_s if periods != 1 else pid.period_s
 
     @property
+    def stepped_at_s(self) -> float:
+        """The time of the last step (inf: none yet): the cycle the values belong to."""
+        return self._t_prev_s
+
+    @property
     def inner_pid(self) -> Pid:
         """The PID whose output is the force (for the P, I and D terms in telemetry)."""
         if self.scheme == "ffpid":

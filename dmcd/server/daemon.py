@@ -134,7 +134,7 @@ class Daemon:
         self.service_until_ns: int | None = None  # the window's end while serving requests
         self.pending: list[Pending] = []  # planning requests put off to the next window
         self.plans_deferred = 0
-        self.cycle_k = 0  # the clock's deadline number of the last cycle
+        self.cycle_k = 0  # the deadline number of the cycle the core's values are from
         self.limits: Limits = config.move.limits()  # in force: set_limits lowers them
         self.stop_reason: str | None = None
         self.exit_stop_planned = False
@@ -407,7 +407,6 @@ class Daemon:
         until ``service_until_ns`` (time.monotonic_ns). Returns the cycle's time (s)."""
         t = timing.k * self.period
         self.t_s = t
-        self.cycle_k = timing.k
         self.last_jitter_ns = timing.jitter_ns
         started = time.monotonic_ns()
         try:
@@ -415,6 +414,8 @@ class Daemon:
         except Exception as exc:  # the bus, a backend, the core, the supervisor: a fault
             self._internal(exc, "in the cycle", True)
         self.stats.record(timing.jitter_ns, time.monotonic_ns() - started, timing.skipped)
+        if self.loop.stepped_at_s == t:  # the core ran on fresh feedback: its values are k's
+            self.cycle_k = timing.k
         try:
             if timing.skipped and self.runner.supervise:
                 streak = self.supervisor.overruns(timing.k, timing.skipped)

@@ -152,7 +152,7 @@ TELEMETRY_FIELDS: Mapping[str, str] = MappingProxyType(
         "zone": "backlash zone of the gain schedule",
         "state": "daemon state",
         "jitter_us": "cycle start jitter, us",
-        "cycle": "the cycle's deadline number k (t = k * period; a gap: skipped deadlines)",
+        "cycle": "deadline number k of the cycle the core's values are from (t = k*period)",
     }
 )
 """The fields ``subscribe`` can stream, with their meaning and unit."""
