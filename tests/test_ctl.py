@@ -283,6 +283,27 @@ def test_move_to_a_negative_position(
     assert server.calls == [("move", {"position": -0.05})]
 
 
+def test_jog_sends_the_velocity_and_its_limits(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    server.replies["jog"] = Reply({"velocity": -0.01, "ramp": 0.5, "retargeted": False})
+    status, out, err = at(server, capsys, "jog", "-0.01", "--amax", "0.01")
+    assert status == 0, err
+    assert server.calls == [("jog", {"velocity": -0.01, "amax": 0.01})]
+    assert out.startswith("jog at -10 mm/s: ")
+    assert at(server, capsys, "jog", "2000")[0] == 2  # outside the protocol's range: no call
+    assert len(server.calls) == 1
+
+
+def test_set_limits_sends_only_the_options_given(
+    server: FakeServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    server.replies["set_limits"] = Reply({"limits": {"vmax": 0.01}, "replanned": None})
+    assert at(server, capsys, "set-limits", "--vmax", "0.01")[0] == 0
+    assert at(server, capsys, "--json", "set-limits")[0] == 0
+    assert server.calls == [("set_limits", {"vmax": 0.01}), ("set_limits", {})]
+
+
 def test_move_wait_waits_until_idle_then_prints_the_status_line(
     server: FakeServer, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -664,7 +664,7 @@ def test_ranges_table() -> None:
     assert SIGNALS == ("position", "velocity", "acceleration")
     assert tuple(TELEMETRY_FIELDS) == (
         "t", "x", "v", "x_ref", "v_ref", "a_ref", "u", "tau_a", "tau_b",
-        "preload", "zone", "state", "jitter_us", "cycle",
+        "preload", "zone", "state", "jitter_us", "cycle", "compute_us",
     )  # fmt: skip
 
 

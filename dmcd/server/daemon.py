@@ -134,6 +134,9 @@ class Daemon:
         self.service_until_ns: int | None = None  # the window's end while serving requests
         self.pending: list[Pending] = []  # planning requests put off to the next window
         self.plans_deferred = 0
+        self.plans = 0  # planning requests run (move, jog, set_limits), with their cost:
+        self.plan_last_ns = self.plan_worst_ns = 0  # what the window paid for the last one
+        self.last_compute_ns = 0
         self.cycle_k = 0  # the deadline number of the cycle the core's values are from
         self.limits: Limits = config.move.limits()  # in force: set_limits lowers them
         self.stop_reason: str | None = None
@@ -413,7 +416,8 @@ class Daemon:
             self.runner.cycle(t)
         except Exception as exc:  # the bus, a backend, the core, the supervisor: a fault
             self._internal(exc, "in the cycle", True)
-        self.stats.record(timing.jitter_ns, time.monotonic_ns() - started, timing.skipped)
+        self.last_compute_ns = compute_ns = time.monotonic_ns() - started
+        self.stats.record(timing.jitter_ns, compute_ns, timing.skipped)
         if self.loop.stepped_at_s == t:  # the core ran on fresh feedback: its values are k's
             self.cycle_k = timing.k
         try:
@@ -564,6 +568,8 @@ class Daemon:
             self.pending.append(Pending(client, request, params))
             self.plans_deferred += 1
             return DEFERRED
+        if request.method in PLANNING:
+            return self._timed(handler, params)
         if request.method == "wait":
             return handler(client, request, params)
         if request.method in ("subscribe", "unsubscribe"):
@@ -710,7 +716,7 @@ class Daemon:
             request = item.request
             self.status_k = -1
             try:
-                result = getattr(self, "_rpc_" + request.method)(item.params)
+                result = self._timed(getattr(self, "_rpc_" + request.method), item.params)
                 line = protocol.response(request.id, result)
             except RpcError as exc:
                 line = protocol.error_response(request.id, exc)
@@ -720,6 +726,16 @@ class Daemon:
                 )
             if not request.is_notification and item.client in self.server.clients:
                 item.client.send(line)
+
+    def _timed(self, handler: Callable[[dict[str, Any]], Any], params: dict[str, Any]) -> Any:
+        """A planning request, its cost counted (status: server.plan_last_us, ...)."""
+        started = time.monotonic_ns()
+        try:
+            return handler(params)
+        finally:
+            self.plans += 1
+            self.plan_last_ns = spent = time.monotonic_ns() - started
+            self.plan_worst_ns = max(self.plan_worst_ns, spent)
 
     def _state_at(self, t0: float, method: str) -> tuple[float, float, float, float]:
         """The running reference's state at ``t0`` (the switching cycle); BUSY in a quick
@@ -1007,7 +1023,10 @@ class Daemon:
                 "clients": len(self.server.clients),
                 "errors": self.server_errors,
                 "telemetry_deferred": self.telemetry_deferred,
+                "plans": self.plans,
                 "plans_deferred": self.plans_deferred,
+                "plan_last_us": self.plan_last_ns / 1e3,
+                "plan_worst_us": self.plan_worst_ns / 1e3,
             },
             "internal_errors": self.internal_errors,
             "gc": self.collector.as_dict(),
@@ -1024,6 +1043,7 @@ class Daemon:
             "v_ref": loop.v_ref, "a_ref": loop.a_ref, "u": loop.u_nm, "tau_a": loop.tau_a_nm,
             "tau_b": loop.tau_b_nm, "preload": loop.preload_nm, "zone": loop.zone,
             "state": self.state, "jitter_us": self.last_jitter_ns / 1e3, "cycle": self.cycle_k,
+            "compute_us": self.last_compute_ns / 1e3,
         })  # fmt: skip
         return values
 

@@ -153,6 +153,7 @@ TELEMETRY_FIELDS: Mapping[str, str] = MappingProxyType(
         "state": "daemon state",
         "jitter_us": "cycle start jitter, us",
         "cycle": "deadline number k of the cycle the core's values are from (t = k*period)",
+        "compute_us": "the cycle's compute time (SYNC to torques sent), us",
     }
 )
 """The fields ``subscribe`` can stream, with their meaning and unit."""
