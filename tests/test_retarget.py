@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import socket
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,8 @@ import pytest
 from dmcd.control.cascade import MOVE
 from dmcd.runtime.supervisor import STOP, Fault
 from dmcd.server import protocol
+from dmcd.server.daemon import PLAN_LEAD_S
+from dmcd.server.planning import PlannerProcess
 from dmcd.server.protocol import RpcError
 from dmcd.trajectory import Limits, plan_stop
 from dmcd.trajectory.extent import trajectory_inside
@@ -190,7 +193,7 @@ def test_no_retarget_during_a_quick_stop_or_a_fault(harness: Harness) -> None:
         assert refused.value.code == protocol.FAULTED
     # the quick stop's motion itself is never replaced, whoever asks
     with pytest.raises(RpcError) as busy:
-        h.daemon._state_at(h.daemon.t_s + h.daemon.period, "move")
+        h.daemon._state_now(h.daemon.t_s + h.daemon.period, "move")
     assert busy.value.code == protocol.BUSY
 
 
@@ -352,41 +355,62 @@ def test_wait_settled_answers_on_the_new_target_not_the_old_one(harness: Harness
         client.close()
 
 
-def test_a_plan_that_does_not_fit_the_window_runs_after_the_next_cycle(
+def test_a_plan_from_the_planner_process_switches_at_its_predicted_cycle(
     harness: Harness,
 ) -> None:
-    """The harness serves with 0.3 ms left: below the move's plan budget, so a move over
-    the socket is put off, planned right after the next cycle for the cycle after, and
-    answered then; the reference stays continuous."""
+    """The real daemon's path: a move over the socket while moving is planned by the
+    planner process for the state PLAN_LEAD_S ahead and switched in at that cycle (planned
+    again when the answer comes too late: here the cycles run faster than real time)."""
     h = harness
     log = Log(h)
     settle_at(h, log, 0.0)
+    h.daemon.planner = PlannerProcess()
     client = _socket_client(h)
     try:
         h.call("move", position=0.05)
         log.cycles(1000)
         _send(client, 7, "move", position=0.02)
-        deferred_before = h.daemon.plans_deferred
         answers: list[dict[str, Any]] = []
-        deferred_at = answered_at = -1
-        for _ in range(500):  # a window the cycle ate is served within 50 cycles
+        switches: list[float] = []
+        for _ in range(20_000):  # bounded: a late answer costs PLAN_LEAD_S of cycles
             log.cycles(1)
-            if deferred_at < 0 and h.daemon.pending:
-                deferred_at = h.daemon.cycle_k
+            if h.daemon.jobs:
+                switches.append(h.daemon.jobs[0].t_switch)
             answers += _answers(client)
             if answers:
-                answered_at = h.daemon.cycle_k
                 break
+            time.sleep(0.0002)  # a little real time for the worker, as the cycle leaves it
         (answer,) = answers
-        assert h.daemon.plans_deferred == deferred_before + 1 and not h.daemon.pending
         result = answer["result"]
         assert result["retargeted"] and result["to"] == 0.02
-        # put off in the window after cycle n, planned right after cycle n + 1 for n + 2
-        assert answered_at == deferred_at + 1
-        assert round(result["start"] / h.daemon.period) == deferred_at + 2
-        assert h.status()["server"]["plans_deferred"] == h.daemon.plans_deferred
+        assert result["start"] == switches[-1]  # switched at the cycle it was planned for
+        assert h.daemon.loop.ref_t0_s == switches[-1] and not h.daemon.jobs
+        lead = round(PLAN_LEAD_S / h.daemon.period)
+        assert round(switches[0] / h.daemon.period) >= log.ref[0][0] + 1000 + lead - 1
+        server = h.status()["server"]
+        assert server["plans_offloaded"] == 1 and server["plan_reissues"] == len(set(switches)) - 1
         log.until_settled(20_000)
         assert abs(h.status()["position"] - 0.02) <= 3 * UM
         check_continuous(log.ref, limits_of(h), h.daemon.period)
+        # a refusal travels back the same way: -32001 naming the excursion, nothing changed
+        h.call("move", position=0.095)
+        log.cycles(2500)
+        reference = h.daemon.loop.reference
+        _send(client, 8, "move", position=0.03, amax=0.004)
+        answers = []
+        for _ in range(20_000):
+            log.cycles(1)
+            answers += _answers(client)
+            if answers:
+                break
+            time.sleep(0.0002)
+        (refused,) = answers
+        assert refused["error"]["code"] == protocol.OUTSIDE_LIMITS
+        assert "beyond soft_max 0.1 m" in refused["error"]["message"]
+        assert h.daemon.loop.reference is reference
     finally:
         client.close()
+        planner = h.daemon.planner
+        h.daemon.planner = None
+        if planner is not None:
+            planner.close()

@@ -13,12 +13,15 @@ Motion is one of ``hold``, ``move`` (a planned step), ``jog`` (to a velocity, he
 reports it, with why the last motion was cut short.
 
 Switching while moving (a retarget, a jog, a re-plan under new limits): the new plan
-starts from the running reference's exact state at the cycle in which it takes effect
-(the next one), so x, v, a and j are continuous across the switch. It is planned inline,
-between cycles, when its budget (:data:`PLAN_BUDGET_NS`) fits in what is left of the
-service window; else it is queued and planned first thing after the next cycle (where a
-window has the most spare time), for the state of the cycle after that: either way the
-state is the one predicted for the switching cycle, and no deadline pays for a plan.
+starts from the running reference's exact state at the cycle in which it takes effect,
+so x, v, a and j are continuous across the switch. Such a plan (hundreds of µs in pure
+Python: more than a loaded 1 kHz cycle has to spare) is computed by a planner process
+(:mod:`dmcd.server.planning`) for the state the running reference will have
+:data:`PLAN_LEAD_S` later, and switched in at exactly that cycle; the request is answered
+then. The reference being a known function of time, the predicted state is exact; an
+answer that comes too late, or a reference replaced meanwhile, is planned again for a
+later cycle. Without a planner process (the lockstep tests, a worker that died) the plan
+runs inline for the next cycle.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any
 
 import can
 import structlog
@@ -49,16 +52,15 @@ from dmcd.runtime.supervisor import STOP, Fault, Supervisor
 from dmcd.runtime.telemetry import Telemetry
 from dmcd.schema import Config
 from dmcd.server import protocol
+from dmcd.server.planning import Outcome, PlannerProcess, Spec, outcome_of
 from dmcd.server.protocol import Request, RpcError
 from dmcd.server.sdnotify import Notifier
 from dmcd.server.socket_server import DEFERRED, Client, SocketServer
-from dmcd.trajectory import Limits, Trajectory, plan, plan_from_state, plan_stop
-from dmcd.trajectory.extent import SoftLimitExcursion, check_trajectory_inside
-from dmcd.trajectory.jog import JogReference, plan_jog
+from dmcd.trajectory import Limits, Trajectory, plan, plan_stop
+from dmcd.trajectory.jog import JogReference
 from dmcd.trajectory.track import START_VELOCITY_TOLERANCE_M_S, TrackGuard, plan_track
 
 log = structlog.get_logger("dmcd.daemon")
-P = TypeVar("P", Trajectory, JogReference)
 
 SERVICE_MARGIN_NS = 150_000
 """Socket work stops this long before the next deadline."""
@@ -72,10 +74,12 @@ stay due and are served first in the next cycle, so many clients lower their rat
 the cycle's."""
 GIL_SWITCH_INTERVAL_S = 2e-4
 """While serving: how long another Python thread may keep the GIL from a waiting cycle."""
-PLAN_BUDGET_NS = {"move": 400_000, "jog": 900_000, "set_limits": 900_000}
-"""What a plan may take (the from-state plan with its soft-limit check; a jog's stop
-search): a planning request runs inline only when this much is left of the window."""
-PLANNING = frozenset(PLAN_BUDGET_NS)
+PLANNING = frozenset({"move", "jog", "set_limits"})
+PLAN_LEAD_S = 0.02
+"""A plan handed to the planner process takes effect this long after the request (at a
+cycle): the worker's time on a loaded host, and the retarget's latency."""
+MAX_REISSUES = 20
+"""A plan planned again this often (late answers) is computed inline instead."""
 LIMIT_UNITS = {"vmax": "m/s", "amax": "m/s^2", "jmax": "m/s^3", "smax": "m/s^4"}
 WATCHDOG_MAX_SKIPPED_SHARE = 0.5
 """WATCHDOG=1 is withheld when more than this share of the deadlines since the last one
@@ -90,13 +94,28 @@ def default_socket_path() -> str:
     return os.environ.get("DMCD_SOCKET") or default_socket()
 
 
-@dataclass
-class Pending:
-    """A planning request put off to the start of the next window."""
+Planned = Trajectory | JogReference
+State4 = tuple[float, float, float, float]
+Finish = Callable[[Planned, float, State4], dict[str, Any]]
+"""Switches to the plan at the time given, from the state given; returns the result."""
+
+
+@dataclass(eq=False)
+class Job:
+    """A plan from a state, computed by the planner process for the switch at ``t_switch``."""
 
     client: Client
     request: Request
-    params: dict[str, Any]
+    spec: Spec
+    finish: Finish
+    method: str
+    job_id: int = 0
+    t_switch: float = 0.0
+    state: State4 = (0.0, 0.0, 0.0, 0.0)
+    reference: Any = None  # the running reference the state was predicted on
+    ref_t0: float = 0.0
+    outcome: Outcome | None = None
+    reissues: int = 0
 
 
 @dataclass
@@ -131,9 +150,12 @@ class Daemon:
         self.track_end_s = math.inf
         self.jog: JogReference | None = None  # the running jog (motion "jog")
         self.jog_stop_s = math.inf  # when the running jog's own planned stop begins
-        self.service_until_ns: int | None = None  # the window's end while serving requests
-        self.pending: list[Pending] = []  # planning requests put off to the next window
-        self.plans_deferred = 0
+        self.planner: PlannerProcess | None = None  # plans from a moving state (dmcd run)
+        self.jobs: list[Job] = []  # waiting for the planner; the first one is out
+        self.next_job_id = 0
+        self.asker: tuple[Client, Request] | None = None  # the planning request being run
+        self.plans_offloaded = 0
+        self.plan_reissues = 0
         self.plans = 0  # planning requests run (move, jog, set_limits), with their cost:
         self.plan_last_ns = self.plan_worst_ns = 0  # what the window paid for the last one
         self.last_compute_ns = 0
@@ -188,6 +210,8 @@ class Daemon:
     def _serve(self) -> int:
         cfg = self.config
         self.build(RealTimeClock(self.period))
+        # before the real-time set-up: the worker is a fresh interpreter, not FIFO, not locked
+        self.planner = PlannerProcess()
         notify = Notifier()
         report = rt.apply(cfg.daemon.fifo_priority or None, cfg.daemon.lock_memory, True)
         for warning in report.warnings:
@@ -206,6 +230,8 @@ class Daemon:
         finally:
             sys.setswitchinterval(switch_s)
             self.server.close()
+            if self.planner is not None:
+                self.planner.close()
             rt.thaw_gc()
             if not self.exit_stop_planned:
                 notify.stopping("stopping: disabling the drives")
@@ -428,9 +454,8 @@ class Daemon:
             self._after_cycle(t)
         except Exception as exc:  # the planner, a fault reaction, the telemetry: a fault
             self._internal(exc, "between cycles", False)
-        if self.pending:
-            self._run_pending()
-        self.service_until_ns = service_until_ns
+        if self.jobs:
+            self._poll_jobs()
         try:
             self.server.service(service_until_ns)
         except Exception:  # a bug in the command server: the cycle and recorder go on
@@ -438,8 +463,6 @@ class Daemon:
             if self.server_errors <= 10 or self.server_errors % 1000 == 0:
                 log.exception("command server failed; the cycle goes on",
                               errors=self.server_errors)  # fmt: skip
-        finally:
-            self.service_until_ns = None
         if self.recorder.busy:  # a flight recording is written in what is left
             self.recorder.step(service_until_ns)
         return t
@@ -564,12 +587,12 @@ class Daemon:
         handler = getattr(self, "_rpc_" + request.method)
         if request.method != "status":
             self.status_k = -1  # a command may change what status says: build it afresh
-        if request.method in PLANNING and self._no_time_for(request.method):
-            self.pending.append(Pending(client, request, params))
-            self.plans_deferred += 1
-            return DEFERRED
         if request.method in PLANNING:
-            return self._timed(handler, params)
+            self.asker = (client, request) if client is not None else None
+            try:
+                return self._timed(handler, params)
+            finally:
+                self.asker = None
         if request.method == "wait":
             return handler(client, request, params)
         if request.method in ("subscribe", "unsubscribe"):
@@ -617,13 +640,16 @@ class Daemon:
                 f"position {x1} m is outside the soft limits [{d.soft_min_m}, {d.soft_max_m}] m",
             )
         limits = self._move_limits(p)
+        if self.moving:  # a retarget from the running reference's state at the switch
+
+            def retarget(traj: Planned, t0: float, state: State4) -> dict[str, Any]:
+                self._switch(traj, t0, traj.duration, x1, "move")
+                return {"from": state[0], "to": x1, "duration": traj.duration, "start": t0,
+                        "retargeted": True}  # fmt: skip
+
+            self._state_now(self.t_s + self.period, "move")  # BUSY in a quick stop
+            return self._plan(("move", x1, limits, d.soft_min_m, d.soft_max_m), retarget, "move")
         t0 = self.t_s + self.period
-        if self.moving:  # a retarget from the running reference's state at t0
-            state = self._state_at(t0, "move")
-            traj = self._plan_inside(lambda: plan_from_state(state, x1, limits))
-            self._switch(traj, t0, traj.duration, x1, "move")
-            return {"from": state[0], "to": x1, "duration": traj.duration, "start": t0,
-                    "retargeted": True}  # fmt: skip
         m = self.config.move
         x0 = self.loop.target_m
         try:
@@ -645,24 +671,26 @@ class Daemon:
                 f"in force), got {v1}",
                 {"field": "params.velocity", "min": -limits.vmax, "max": limits.vmax},
             )
-        t0 = self.t_s + self.period
+        self._state_now(self.t_s + self.period, "jog")  # BUSY in a quick stop
         moving = self.moving
-        state = self._state_at(t0, "jog") if moving else (self.loop.target_m, 0.0, 0.0, 0.0)
-        jog = self._start_jog(state, v1, limits, t0)
-        return {"velocity": v1, "start": t0, "ramp": jog.t_cruise_s,
-                "stop_at": t0 + jog.stop_at_s if jog.stop is not None else None,
-                "stop_position": jog.end_position, "retargeted": moving}  # fmt: skip
 
-    def _start_jog(self, state: tuple[float, float, float, float], v1: float, limits: Limits,
-                   t0: float) -> JogReference:  # fmt: skip
+        def started(jog: Planned, t0: float, state: State4) -> dict[str, Any]:
+            assert isinstance(jog, JogReference)
+            self._start_jog(jog, t0)
+            return {"velocity": v1, "start": t0, "ramp": jog.t_cruise_s,
+                    "stop_at": t0 + jog.stop_at_s if jog.stop is not None else None,
+                    "stop_position": jog.end_position, "retargeted": moving}  # fmt: skip
+
+        return self._plan(self._jog_spec(v1, limits), started, "jog")
+
+    def _jog_spec(self, v1: float, limits: Limits) -> Spec:
         d = self.config.daemon
-        jog = self._plan_inside(
-            lambda: plan_jog(state, v1, limits, d.soft_min_m, d.soft_max_m, self.period)
-        )
+        return ("jog", v1, limits, d.soft_min_m, d.soft_max_m, self.period)
+
+    def _start_jog(self, jog: JogReference, t0: float) -> None:
         self._switch(jog, t0, jog.duration, jog.end_position, "jog")
         self.jog = jog
         self.jog_stop_s = t0 + jog.stop_at_s
-        return jog
 
     def _jog_stopping(self, t: float) -> None:
         """The jog's own planned stop has begun (planned with the jog): say so."""
@@ -682,50 +710,121 @@ class Daemon:
         m = self.config.move
         new = self._capped(p, {"vmax": m.vmax, "amax": m.amax, "jmax": m.jmax,
                                "smax": m.smax}, "set_limits")  # fmt: skip
-        replanned = None
-        if self.moving and self.motion in ("move", "jog") and self.state == "moving":
-            t0 = self.t_s + self.period
-            state = self._state_at(t0, "set_limits")
-            if self.motion == "move":
-                x1 = self.loop.target_m
-                traj = self._plan_inside(lambda: plan_from_state(state, x1, new))
-                self._switch(traj, t0, traj.duration, x1, "move")
+        motion = self.motion
+        if not (self.moving and motion in ("move", "jog") and self.state == "moving"):
+            self.limits = new
+            return {"limits": self._limits_dict(), "replanned": None}
+
+        def replanned(planned: Planned, t0: float, state: State4) -> dict[str, Any]:
+            if isinstance(planned, JogReference):
+                self._start_jog(planned, t0)
             else:
-                assert self.jog is not None
-                v1 = max(-new.vmax, min(new.vmax, self.jog.v1))
-                self._start_jog(state, v1, new, t0)
-            replanned = self.motion
-        self.limits = new
-        return {"limits": self._limits_dict(), "replanned": replanned}
+                self._switch(planned, t0, planned.duration, planned.end[0], "move")
+            self.limits = new
+            return {"limits": self._limits_dict(), "replanned": motion}
+
+        if motion == "move":
+            d = self.config.daemon
+            spec: Spec = ("move", self.loop.target_m, new, d.soft_min_m, d.soft_max_m)
+        else:
+            assert self.jog is not None
+            spec = self._jog_spec(max(-new.vmax, min(new.vmax, self.jog.v1)), new)
+        return self._plan(spec, replanned, "set_limits")
 
     def _limits_dict(self) -> dict[str, float]:
         lim = self.limits
         return {"vmax": lim.vmax, "amax": lim.amax, "jmax": lim.jmax, "smax": lim.smax}
 
-    def _no_time_for(self, method: str) -> bool:
-        """Inside the service window with less than the plan's budget left (outside it, a
-        direct call such as the lockstep tests', there is no window to protect)."""
-        until = self.service_until_ns
-        return until is not None and time.monotonic_ns() + PLAN_BUDGET_NS[method] > until
+    def _plan(self, spec: Spec, finish: Finish, method: str) -> Any:
+        """Plan ``spec`` from the reference's state at the switch, then ``finish``: inline
+        for the next cycle, or by the planner process for a cycle :data:`PLAN_LEAD_S` on
+        (answered when it switches: DEFERRED)."""
+        planner, asker = self.planner, self.asker
+        if planner is None or not planner.alive or asker is None:
+            t0 = self.t_s + self.period
+            state = self._state_now(t0, method)
+            return finish(self._planned(outcome_of(spec, state)), t0, state)
+        job = Job(asker[0], asker[1], spec, finish, method)
+        self.jobs.append(job)
+        self.plans_offloaded += 1
+        if len(self.jobs) == 1:
+            self._issue(job)
+        return DEFERRED
 
-    def _run_pending(self) -> None:
-        """The planning requests put off by the last window, right after this cycle; each
-        answered now (the client may have gone: then it is run, not answered)."""
-        pending, self.pending = self.pending, []
-        for item in pending:
-            request = item.request
-            self.status_k = -1
+    def _issue(self, job: Job) -> None:
+        """Send ``job`` for the switch at the cycle PLAN_LEAD_S from now, with the state
+        the running reference will have then."""
+        k = round(self.t_s / self.period) + max(2, round(PLAN_LEAD_S / self.period))
+        job.t_switch = k * self.period
+        job.state = self._state_now(job.t_switch, job.method)
+        job.reference, job.ref_t0 = self.loop.reference, self.loop.ref_t0_s
+        job.outcome = None
+        self.next_job_id += 1
+        job.job_id = self.next_job_id
+        assert self.planner is not None
+        if not self.planner.submit(job.job_id, job.spec, job.state):
+            job.outcome = outcome_of(job.spec, job.state)  # the worker is gone: inline
+
+    def _poll_jobs(self) -> None:
+        """After each cycle: take the planner's answer; at the cycle before the switch,
+        switch (and answer), or plan again when too late or the reference has changed."""
+        job = self.jobs[0]
+        planner = self.planner
+        assert planner is not None
+        if job.outcome is None:
+            answer = planner.poll()
+            if answer is not None and answer[0] == job.job_id:
+                job.outcome = answer[1]
+        t0 = self.t_s + self.period
+        eps = 1e-6 * self.period
+        if t0 < job.t_switch - eps:
+            return  # not yet
+        started = time.monotonic_ns()
+        self.status_k = -1
+        try:
+            self._require_enabled()
+            loop = self.loop
+            fresh = loop.reference is job.reference and loop.ref_t0_s == job.ref_t0
+            if job.outcome is None or not fresh or self.t_s >= job.t_switch - eps:
+                # too late (or skipped deadlines past the switch), or replaced meanwhile
+                job.reissues += 1
+                self.plan_reissues += 1
+                if job.reissues <= MAX_REISSUES and planner.alive:
+                    self._issue(job)
+                    return
+                state = self._state_now(t0, job.method)
+                result = job.finish(self._planned(outcome_of(job.spec, state)), t0, state)
+            else:
+                result = job.finish(self._planned(job.outcome), job.t_switch, job.state)
+            line = protocol.response(job.request.id, result)
+        except RpcError as exc:
+            line = protocol.error_response(job.request.id, exc)
+        finally:
+            self.plan_last_ns = spent = time.monotonic_ns() - started
+            self.plan_worst_ns = max(self.plan_worst_ns, spent)
+        self.jobs.pop(0)
+        if not job.request.is_notification and job.client in self.server.clients:
+            job.client.send(line)
+        if self.jobs:
             try:
-                result = self._timed(getattr(self, "_rpc_" + request.method), item.params)
-                line = protocol.response(request.id, result)
-            except RpcError as exc:
-                line = protocol.error_response(request.id, exc)
-            except Exception as exc:  # a bug: answered, never fatal to the cycle
-                line = protocol.error_response(
-                    request.id, RpcError(protocol.INTERNAL_ERROR, f"internal error: {exc!r}")
-                )
-            if not request.is_notification and item.client in self.server.clients:
-                item.client.send(line)
+                self._issue(self.jobs[0])
+            except RpcError as exc:  # e.g. a quick stop began: every waiting plan refused
+                for other in self.jobs:
+                    if not other.request.is_notification and other.client in self.server.clients:
+                        other.client.send(protocol.error_response(other.request.id, exc))
+                self.jobs.clear()
+
+    def _planned(self, outcome: Outcome) -> Planned:
+        """The plan, or the RpcError that refuses it (-32001 naming the excursion)."""
+        if outcome[0] == "ok":
+            planned: Planned = outcome[1]
+            return planned
+        if outcome[0] == "excursion":
+            _, position, bound, limit = outcome
+            raise RpcError(protocol.OUTSIDE_LIMITS,
+                           f"the path would reach {position:.6g} m, beyond {bound} {limit:g} m",
+                           {"position": position, "limit": bound})  # fmt: skip
+        raise RpcError(protocol.INVALID_PARAMS, str(outcome[1]))
 
     def _timed(self, handler: Callable[[dict[str, Any]], Any], params: dict[str, Any]) -> Any:
         """A planning request, its cost counted (status: server.plan_last_us, ...)."""
@@ -737,28 +836,17 @@ class Daemon:
             self.plan_last_ns = spent = time.monotonic_ns() - started
             self.plan_worst_ns = max(self.plan_worst_ns, spent)
 
-    def _state_at(self, t0: float, method: str) -> tuple[float, float, float, float]:
-        """The running reference's state at ``t0`` (the switching cycle); BUSY in a quick
-        stop (the fault's reaction is not to be overridden)."""
+    def _state_now(self, t0: float, method: str) -> State4:
+        """The reference's state at ``t0`` (the switching cycle): the running one's, else
+        at rest on the target. BUSY in a quick stop (a fault's reaction is not overridden)."""
         if self.motion == "quickstop":
             raise RpcError(protocol.BUSY, f"a quick stop is running; {method} after it")
         loop = self.loop
-        assert loop.reference is not None
+        if loop.reference is None or not self.moving:
+            if loop.reference is not None and t0 >= loop.ref_end_s:
+                return loop.reference.sample(t0 - loop.ref_t0_s)  # where the move rests
+            return (loop.target_m, 0.0, 0.0, 0.0)
         return loop.reference.sample(t0 - loop.ref_t0_s)
-
-    def _plan_inside(self, planner: Callable[[], P]) -> P:
-        """``planner()``'s plan, refused unless its whole path stays in the soft limits."""
-        d = self.config.daemon
-        try:
-            planned = planner()
-            if not isinstance(planned, JogReference):
-                check_trajectory_inside(planned, d.soft_min_m, d.soft_max_m)
-        except SoftLimitExcursion as exc:
-            raise RpcError(protocol.OUTSIDE_LIMITS, str(exc),
-                           {"position": exc.position_m, "limit": exc.bound}) from exc  # fmt: skip
-        except PlanningError as exc:
-            raise RpcError(protocol.INVALID_PARAMS, str(exc)) from exc
-        return planned
 
     def _switch(self, reference: Any, t0: float, duration: float, target: float,
                 motion: str) -> None:  # fmt: skip
@@ -1024,7 +1112,8 @@ class Daemon:
                 "errors": self.server_errors,
                 "telemetry_deferred": self.telemetry_deferred,
                 "plans": self.plans,
-                "plans_deferred": self.plans_deferred,
+                "plans_offloaded": self.plans_offloaded,
+                "plan_reissues": self.plan_reissues,
                 "plan_last_us": self.plan_last_ns / 1e3,
                 "plan_worst_us": self.plan_worst_ns / 1e3,
             },
