@@ -11,9 +11,12 @@ same client load (a 1 kHz telemetry subscriber with ``cycle``, ``jitter_us`` and
 
 For each phase: deadlines skipped and overruns (the status counters' difference), and
 from the telemetry the per-cycle start jitter and compute time (p50, p99, max); for the
-retargets the cost of each plan as the window paid it (status ``server.plan_last_us``)
-and how many were put off to the next window (``server.plans_deferred``). The planning
-happens between cycles, so it shows in jitter and deadline misses, not in compute.
+retargets what each cost the cycle's thread (status ``server.plan_last_us``: predicting
+the state and handing it over, or switching to the plan the planner process sent back),
+and how many went to that process and how many had to be planned again because the
+answer came after the cycle it was planned for (``server.plans_offloaded``,
+``server.plan_reissues``). Whatever runs between cycles shows in the jitter and the
+deadline misses, not in the compute time.
 
     python bench/bench_retarget.py [--runs 3] [--seconds 10] [--json]
 """
@@ -123,7 +126,8 @@ def phase(rpc: Rpc, sub: Subscriber, seconds: float, targets: list[float] | None
         "retargets": len(plans), "retargeted": retargeted,
         "plan_p50_us": pct(plans, 0.5), "plan_p99_us": pct(plans, 0.99),
         "plan_max_us": max(plans, default=float("nan")),
-        "plans_deferred": after["server"]["plans_deferred"] - before["server"]["plans_deferred"],
+        "offloaded": after["server"]["plans_offloaded"] - before["server"]["plans_offloaded"],
+        "reissues": after["server"]["plan_reissues"] - before["server"]["plan_reissues"],
         "faults": after["fault"],
     }  # fmt: skip
 
@@ -170,9 +174,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(
         "| run | phase | cycles | skipped | overruns | jitter p50/p99/max µs "
-        "| compute p50/p99/max µs | retargets | plan p50/p99/max µs | deferred |"
+        "| compute p50/p99/max µs | retargets | cost p50/p99/max µs | offloaded | reissued |"
     )
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for i, r in enumerate(results):
         for name in ("idle", "retarget"):
             p = r[name]
@@ -183,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{p['jitter_max_us']:.0f} | {p['compute_p50_us']:.0f} / "
                   f"{p['compute_p99_us']:.0f} / {p['compute_max_us']:.0f} "
                   f"| {p['retargeted']}/{p['retargets']} | {plan} "
-                  f"| {p['plans_deferred']} |")  # fmt: skip
+                  f"| {p['offloaded']} | {p['reissues']} |")  # fmt: skip
     for name in ("idle", "retarget"):
         skipped = [r[name]["skipped"] for r in results]
         print(f"{name}: skipped deadlines per run {skipped}, median {statistics.median(skipped)}")

@@ -40,10 +40,10 @@ Error codes (the ``error.code`` of a response; :data:`ERROR_CODES`)::
 
 Motion methods (the daemon's ``_rpc_*``; the reference is always continuous in x, v, a
 and j, and every plan starts from the reference's exact state at the cycle in which it
-takes effect, the one after the request is answered)::
+takes effect, the result's "start")::
 
     move {position, vmax?, amax?, jmax?, smax?}
-        From rest: the time-optimal rest-to-rest move. While moving (a move, a jog, a
+        From rest: the time-optimal rest-to-rest move, from the next cycle. While moving (a move, a jog, a
         planned stop or a track): a retarget, planned from the state the running
         reference has at the switch (dmcd.trajectory.plan_from_state); its result adds
         "retargeted": true and "from" is that state's position. Refused with BUSY during
@@ -70,9 +70,12 @@ takes effect, the one after the request is answered)::
         not. When the re-planned path would leave the soft limits the override is refused
         (-32001) and nothing changes.
 
-Planning never costs a deadline: a planning request (move, jog, set_limits) runs inline
-in the service window when its budget still fits before the window ends, else first thing
-after the next cycle (answered then), for the state of the cycle after that one.
+Planning never costs a deadline: a plan from a moving state (a retarget, any jog, a
+re-plan by set_limits) is computed by the daemon's planner process for the state the
+running reference will have 20 ms later (``PLAN_LEAD_S``), and switched in at exactly that
+cycle; the answer comes then, and its "start" is that cycle's time. A late answer, or a
+reference replaced meanwhile, is planned again for a later cycle (status
+server.plan_reissues). A move from rest is planned inline and starts at the next cycle.
 
 Every ``INVALID_PARAMS`` message names the field and what it must be, e.g.
 ``params.vmax must be a number in (0, 1e6] m/s, got -1``, and its ``data`` is
