@@ -43,9 +43,9 @@ and j, and every plan starts from the reference's exact state at the cycle in wh
 takes effect, the result's "start")::
 
     move {position, vmax?, amax?, jmax?, smax?}
-        From rest: the time-optimal rest-to-rest move, from the next cycle. While moving (a move, a jog, a
-        planned stop or a track): a retarget, planned from the state the running
-        reference has at the switch (dmcd.trajectory.plan_from_state); its result adds
+        From rest: the time-optimal rest-to-rest move, from the next cycle. While
+        moving (a move, a jog, a planned stop or a track): a retarget, planned from the
+        state the running reference has at the switch (plan_from_state); its result adds
         "retargeted": true and "from" is that state's position. Refused with BUSY during
         a quick stop, FAULTED in a fault, and OUTSIDE_LIMITS (-32001) when the new path
         would leave the soft limits (a reversal at speed overshoots before it turns),
