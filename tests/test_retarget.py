@@ -408,6 +408,28 @@ def test_a_plan_from_the_planner_process_switches_at_its_predicted_cycle(
         assert refused["error"]["code"] == protocol.OUTSIDE_LIMITS
         assert "beyond soft_max 0.1 m" in refused["error"]["message"]
         assert h.daemon.loop.reference is reference
+        # the latest command wins: a stop sent after a retarget, before its switch
+        _send(client, 9, "move", position=0.05)
+        for _ in range(200):
+            log.cycles(1)
+            if h.daemon.jobs:
+                break
+        assert h.daemon.jobs
+        stop = h.call("stop")
+        assert not stop["stopped"]
+        answers = []
+        for _ in range(20_000):
+            log.cycles(1)
+            answers += _answers(client)
+            if answers:
+                break
+            time.sleep(0.0002)
+        (superseded,) = answers
+        assert superseded["error"]["code"] == protocol.BUSY
+        assert "not applied" in superseded["error"]["message"]
+        assert h.status()["motion"] == "stop" and h.status()["target"] == stop["position"]
+        log.until_settled(20_000)
+        check_continuous(log.ref, limits_of(h), h.daemon.period)
     finally:
         client.close()
         planner = h.daemon.planner

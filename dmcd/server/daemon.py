@@ -106,7 +106,7 @@ class Job:
 
     client: Client
     request: Request
-    spec: Spec
+    make_spec: Callable[[], Spec]  # built when sent: with the limits in force then
     finish: Finish
     method: str
     job_id: int = 0
@@ -648,7 +648,11 @@ class Daemon:
                         "retargeted": True}  # fmt: skip
 
             self._state_now(self.t_s + self.period, "move")  # BUSY in a quick stop
-            return self._plan(("move", x1, limits, d.soft_min_m, d.soft_max_m), retarget, "move")
+            return self._plan(
+                lambda: ("move", x1, self._move_limits(p), d.soft_min_m, d.soft_max_m),
+                retarget,
+                "move",
+            )
         t0 = self.t_s + self.period
         m = self.config.move
         x0 = self.loop.target_m
@@ -681,7 +685,7 @@ class Daemon:
                     "stop_at": t0 + jog.stop_at_s if jog.stop is not None else None,
                     "stop_position": jog.end_position, "retargeted": moving}  # fmt: skip
 
-        return self._plan(self._jog_spec(v1, limits), started, "jog")
+        return self._plan(lambda: self._jog_spec(v1, self._move_limits(p)), started, "jog")
 
     def _jog_spec(self, v1: float, limits: Limits) -> Spec:
         d = self.config.daemon
@@ -723,19 +727,19 @@ class Daemon:
             self.limits = new
             return {"limits": self._limits_dict(), "replanned": motion}
 
-        if motion == "move":
+        def spec() -> Spec:
+            if self.motion == "jog" and self.jog is not None:
+                return self._jog_spec(max(-new.vmax, min(new.vmax, self.jog.v1)), new)
             d = self.config.daemon
-            spec: Spec = ("move", self.loop.target_m, new, d.soft_min_m, d.soft_max_m)
-        else:
-            assert self.jog is not None
-            spec = self._jog_spec(max(-new.vmax, min(new.vmax, self.jog.v1)), new)
+            return ("move", self.loop.target_m, new, d.soft_min_m, d.soft_max_m)
+
         return self._plan(spec, replanned, "set_limits")
 
     def _limits_dict(self) -> dict[str, float]:
         lim = self.limits
         return {"vmax": lim.vmax, "amax": lim.amax, "jmax": lim.jmax, "smax": lim.smax}
 
-    def _plan(self, spec: Spec, finish: Finish, method: str) -> Any:
+    def _plan(self, spec: Callable[[], Spec], finish: Finish, method: str) -> Any:
         """Plan ``spec`` from the reference's state at the switch, then ``finish``: inline
         for the next cycle, or by the planner process for a cycle :data:`PLAN_LEAD_S` on
         (answered when it switches: DEFERRED)."""
@@ -743,12 +747,16 @@ class Daemon:
         if planner is None or not planner.alive or asker is None:
             t0 = self.t_s + self.period
             state = self._state_now(t0, method)
-            return finish(self._planned(outcome_of(spec, state)), t0, state)
+            return finish(self._planned(outcome_of(spec(), state)), t0, state)
         job = Job(asker[0], asker[1], spec, finish, method)
         self.jobs.append(job)
         self.plans_offloaded += 1
         if len(self.jobs) == 1:
-            self._issue(job)
+            try:
+                self._issue(job)
+            except Exception:
+                self.jobs.remove(job)
+                raise
         return DEFERRED
 
     def _issue(self, job: Job) -> None:
@@ -762,8 +770,9 @@ class Daemon:
         self.next_job_id += 1
         job.job_id = self.next_job_id
         assert self.planner is not None
-        if not self.planner.submit(job.job_id, job.spec, job.state):
-            job.outcome = outcome_of(job.spec, job.state)  # the worker is gone: inline
+        spec = job.make_spec()
+        if not self.planner.submit(job.job_id, spec, job.state):
+            job.outcome = outcome_of(spec, job.state)  # the worker is gone: inline
 
     def _poll_jobs(self) -> None:
         """After each cycle: take the planner's answer; at the cycle before the switch,
@@ -784,16 +793,19 @@ class Daemon:
         try:
             self._require_enabled()
             loop = self.loop
-            fresh = loop.reference is job.reference and loop.ref_t0_s == job.ref_t0
-            if job.outcome is None or not fresh or self.t_s >= job.t_switch - eps:
-                # too late (or skipped deadlines past the switch), or replaced meanwhile
+            if not (loop.reference is job.reference and loop.ref_t0_s == job.ref_t0):
+                # a later command (stop, quickstop, disable, a move from rest) came first
+                raise RpcError(protocol.BUSY, f"the motion changed before this {job.method} "
+                               "took effect, so it was not applied; send it again")  # fmt: skip
+            if job.outcome is None or self.t_s >= job.t_switch - eps:
+                # too late (or skipped deadlines past the switch): plan again, later
                 job.reissues += 1
                 self.plan_reissues += 1
                 if job.reissues <= MAX_REISSUES and planner.alive:
                     self._issue(job)
                     return
                 state = self._state_now(t0, job.method)
-                result = job.finish(self._planned(outcome_of(job.spec, state)), t0, state)
+                result = job.finish(self._planned(outcome_of(job.make_spec(), state)), t0, state)
             else:
                 result = job.finish(self._planned(job.outcome), job.t_switch, job.state)
             line = protocol.response(job.request.id, result)
