@@ -160,6 +160,11 @@ def plan_jog(
             return JogReference(transition, 0.0, first)
         stop = stop_at(n)
         if stop is not None:
+            for _ in range(4):  # the crossing is found to a quarter cycle: maybe one more
+                later = stop_at(n + 1)
+                if later is None:
+                    break
+                n, stop = n + 1, later
             return JogReference(transition, n * period_s, stop)
         n -= 1
     lo_n, hi_n, best = 0, n, first  # the rest is not monotone here: bisect over the cycles
