@@ -22,6 +22,15 @@ then. The reference being a known function of time, the predicted state is exact
 answer that comes too late, or a reference replaced meanwhile, is planned again for a
 later cycle. Without a planner process (the lockstep tests, a worker that died) the plan
 runs inline for the next cycle.
+
+Downstream of a switch nothing is reset, on purpose: ``ControlLoop.follow`` only swaps
+the reference (the observer, the PID integrators with the friction force they carry, the
+gain schedule's zone stay: the reference is continuous, so the controller's state stays
+right and the torque has no step). The schedule is in its move zone while a reference
+runs, so a retarget mid-move changes no zone; the split judges the error against the new
+target from the switch on; the supervisor's following-error window follows |v_ref|, which
+is continuous; ``settled`` (and with it ``wait settled``) needs the reference to have
+ended, so its timer starts over for the new target.
 """
 
 from __future__ import annotations
@@ -211,7 +220,11 @@ class Daemon:
         cfg = self.config
         self.build(RealTimeClock(self.period))
         # before the real-time set-up: the worker is a fresh interpreter, not FIFO, not locked
-        self.planner = PlannerProcess()
+        try:
+            self.planner = PlannerProcess()
+        except Exception as exc:  # no second process: every plan runs inline instead
+            log.warning("no planner process; plans from a moving state run inline",
+                        error=f"{type(exc).__name__}: {exc}")  # fmt: skip
         notify = Notifier()
         report = rt.apply(cfg.daemon.fifo_priority or None, cfg.daemon.lock_memory, True)
         for warning in report.warnings:
