@@ -87,8 +87,8 @@ def ok(doc: dict[str, Any]) -> dict[str, Any]:
 
 
 def settle(rpc: Rpc) -> dict[str, Any]:
-    ok(rpc.call("wait", until="settled", timeout=40))
-    return ok(rpc.call("status"))
+    """The status at the cycle the daemon found the cart settled (wait's answer)."""
+    return ok(rpc.call("wait", until="settled", timeout=40))
 
 
 def test_steps_jog_set_limits_and_a_refused_reversal_on_the_real_daemon(daemon: Path) -> None:
@@ -105,8 +105,7 @@ def test_steps_jog_set_limits_and_a_refused_reversal_on_the_real_daemon(daemon: 
             assert step["retargeted"] is True and step["to"] == x1
         status = settle(rpc)
         assert abs(status["true_position"] - 0.085) <= TOLERANCE_M
-        assert abs(status["position"] - 0.085) <= TOLERANCE_M
-        assert status["fault"] is None
+        assert status["target"] == 0.085 and status["fault"] is None
 
         # a jog and its stop, then a jog that ends with its own stop inside soft_max
         jog = ok(rpc.call("jog", velocity=-0.01))
@@ -118,22 +117,26 @@ def test_steps_jog_set_limits_and_a_refused_reversal_on_the_real_daemon(daemon: 
         status = settle(rpc)
         assert status["stop_reason"] == "stop requested" and status["position"] < 0.08
         to_limit = ok(rpc.call("jog", velocity=0.03))
-        assert to_limit["stop_position"] <= 0.1
+        # a following-error window (0.5 mm) inside soft_max, from the latest cycle (one
+        # cycle at 30 mm/s is 30 µm)
+        assert 0.1 - 0.5e-3 - 30e-6 <= to_limit["stop_position"] <= 0.1 - 0.5e-3
         status = settle(rpc)
         assert (
             status["stop_reason"].startswith("jog: ") and "soft_max 0.1 m" in status["stop_reason"]
         )
         # at rest on the planned stop's end (settled: within the tolerance of it), inside
-        assert status["target"] == to_limit["stop_position"] and status["position"] <= 0.1
+        assert status["target"] == to_limit["stop_position"] and status["fault"] is None
 
         # set_limits mid-move: the running move is re-planned under the override
-        ok(rpc.call("move", position=0.0))
+        going = ok(rpc.call("move", position=0.0))
         time.sleep(1.5)
+        before = ok(rpc.call("status"))
         lowered = ok(rpc.call("set_limits", vmax=0.01))
-        assert lowered["replanned"] == "move" and lowered["limits"]["vmax"] == 0.01
+        assert lowered["replanned"] == "move", (going, before, lowered)
+        assert lowered["limits"]["vmax"] == 0.01
         assert ok(rpc.call("status"))["limits"]["vmax"] == 0.01
         status = settle(rpc)
-        assert abs(status["position"] - 0.0) <= TOLERANCE_M
+        assert status["target"] == 0.0 and status["fault"] is None
         assert ok(rpc.call("set_limits"))["limits"]["vmax"] == 0.04
 
         # a reversal at speed that would overshoot soft_max: refused, the move arrives
@@ -145,7 +148,7 @@ def test_steps_jog_set_limits_and_a_refused_reversal_on_the_real_daemon(daemon: 
         running = ok(rpc.call("status"))
         assert running["motion"] == "move" and running["target"] == 0.095
         status = settle(rpc)
-        assert abs(status["position"] - 0.095) <= TOLERANCE_M and status["fault"] is None
+        assert status["target"] == 0.095 and status["fault"] is None
     finally:
         watch.close()
         rpc.close()

@@ -216,15 +216,18 @@ def test_a_jog_holds_its_velocity_then_stops_inside_the_soft_limits_at_the_lates
     log.cycles(round((jog["stop_at"] - h.daemon.t_s) * 1000) + 2)
     status = h.status()
     assert status["motion"] == "stop" and status["stop_reason"].startswith("jog: ")
-    assert "inside soft_max 0.1 m" in status["stop_reason"]
+    assert "0.5 mm inside soft_max 0.1 m" in status["stop_reason"]
     log.until_settled(20_000)
     rest = h.status()["position"]
-    assert abs(rest - jog["stop_position"]) <= 3 * UM and jog["stop_position"] <= 0.1
+    assert abs(rest - jog["stop_position"]) <= 3 * UM
+    # a following-error window inside soft_max, from the latest cycle (20 µm per cycle)
+    margin = h.daemon.config.supervisor.min_ferror_m
+    assert margin == 0.5e-3 and 0.1 - margin - 20e-6 <= jog["stop_position"] <= 0.1 - margin
     assert h.status()["motion"] == "hold"
     # the latest cycle: a stop one cycle later would rest beyond soft_max
     free = JogReference(ref.transition)
     late = plan_stop(free.sample(ref.stop_at_s + h.daemon.period), limits_of(h))
-    assert not trajectory_inside(late, -0.01, 0.1)
+    assert not trajectory_inside(late, -0.01 + margin, 0.1 - margin)
     check_continuous(log.ref, limits_of(h), h.daemon.period)
 
 
@@ -409,6 +412,9 @@ def test_a_plan_from_the_planner_process_switches_at_its_predicted_cycle(
         assert "beyond soft_max 0.1 m" in refused["error"]["message"]
         assert h.daemon.loop.reference is reference
         # the latest command wins: a stop sent after a retarget, before its switch
+        log.until_settled(20_000)
+        h.call("move", position=0.0)
+        log.cycles(2000)  # at speed: the stop is shorter than the rest of the move
         _send(client, 9, "move", position=0.05)
         for _ in range(200):
             log.cycles(1)

@@ -700,9 +700,18 @@ class Daemon:
 
         return self._plan(lambda: self._jog_spec(v1, self._move_limits(p)), started, "jog")
 
+    def _jog_margin_m(self) -> float:
+        """How far inside the soft limits a jog's own stop rests: the following-error
+        window at standstill (the cart may lag or lead its reference that far without a
+        fault; resting closer, a reversal's first millimetres, as the split's preload lets
+        go, can carry the measured cart across the limit: a soft_limit fault)."""
+        d = self.config.daemon
+        return min(self.config.supervisor.min_ferror_m, 0.25 * (d.soft_max_m - d.soft_min_m))
+
     def _jog_spec(self, v1: float, limits: Limits) -> Spec:
         d = self.config.daemon
-        return ("jog", v1, limits, d.soft_min_m, d.soft_max_m, self.period)
+        margin = self._jog_margin_m()
+        return ("jog", v1, limits, d.soft_min_m + margin, d.soft_max_m - margin, self.period)
 
     def _start_jog(self, jog: JogReference, t0: float) -> None:
         self._switch(jog, t0, jog.duration, jog.end_position, "jog")
@@ -717,8 +726,9 @@ class Daemon:
         bound = f"soft_max {d.soft_max_m:g} m" if jog.v1 > 0.0 else f"soft_min {d.soft_min_m:g} m"
         self.motion = "stop"
         self.jog = None
+        margin_mm = self._jog_margin_m() * 1e3
         self.stop_reason = (f"jog: the planned stop that rests at {jog.end_position:.6f} m, "
-                            f"inside {bound}")  # fmt: skip
+                            f"{margin_mm:g} mm inside {bound}")  # fmt: skip
         log.info("jog ends with its planned stop inside the soft limits", t=t,
                  velocity=jog.v1, rest=jog.end_position, bound=bound)  # fmt: skip
 

@@ -55,8 +55,10 @@ takes effect, the result's "start")::
     jog {velocity, vmax?, amax?, jmax?, smax?}
         A fourth-order move to the velocity (m/s, |velocity| <= the vmax in force, else
         -32602), from rest or from the running reference's state, then held, until
-        stop, another jog or a move. It ends by itself with the planned stop that rests
-        inside the soft limits from the latest cycle: the result gives "ramp" (s to reach
+        stop, another jog or a move. It ends by itself with the planned stop from the
+        latest cycle that rests inside the soft limits by the following-error window
+        (supervisor.min_ferror_m: a reversal from there cannot carry the measured cart
+        across the limit): the result gives "ramp" (s to reach
         the velocity), "stop_at" (the daemon time that stop begins, null at velocity 0)
         and "stop_position"; when it begins, status says stop_reason "jog: ...". Status
         shows motion "jog", then "stop".
