@@ -24,7 +24,8 @@ from dmcd.runtime.supervisor import STOP, Fault
 from dmcd.server import protocol
 from dmcd.server.daemon import PLAN_LEAD_S
 from dmcd.server.planning import PlannerProcess
-from dmcd.server.protocol import RpcError
+from dmcd.server.protocol import Request, RpcError
+from dmcd.server.socket_server import DEFERRED, Client
 from dmcd.trajectory import Limits, plan_stop
 from dmcd.trajectory.extent import trajectory_inside
 from dmcd.trajectory.jog import JogReference
@@ -415,21 +416,23 @@ def test_a_plan_from_the_planner_process_switches_at_its_predicted_cycle(
         log.until_settled(20_000)
         h.call("move", position=0.0)
         log.cycles(2000)  # at speed: the stop is shorter than the rest of the move
-        _send(client, 9, "move", position=0.05)
-        for _ in range(200):
-            log.cycles(1)
-            if h.daemon.jobs:
-                break
-        assert h.daemon.jobs
+        # straight to dispatch, as the server would call it: no wait for the socket's turn
+        ours, theirs = socket.socketpair()
+        ours.setblocking(False)
+        asker = Client(ours)
+        h.daemon.server.clients.append(asker)
+        request = Request(9, "move", {"position": 0.05}, False)
+        assert h.daemon.dispatch(asker, request) is DEFERRED and h.daemon.jobs
         stop = h.call("stop")
         assert not stop["stopped"]
+        theirs.setblocking(False)
         answers = []
-        for _ in range(20_000):
+        for _ in range(20_000):  # the answer is flushed to the socket after its cycle
             log.cycles(1)
-            answers += _answers(client)
+            answers += _answers(theirs)
             if answers:
                 break
-            time.sleep(0.0002)
+        theirs.close()
         (superseded,) = answers
         assert superseded["error"]["code"] == protocol.BUSY
         assert "not applied" in superseded["error"]["message"]
