@@ -117,9 +117,9 @@ def test_steps_jog_set_limits_and_a_refused_reversal_on_the_real_daemon(daemon: 
         status = settle(rpc)
         assert status["stop_reason"] == "stop requested" and status["position"] < 0.08
         to_limit = ok(rpc.call("jog", velocity=0.03))
-        # a following-error window (0.5 mm) inside soft_max, from the latest cycle (one
-        # cycle at 30 mm/s is 30 µm)
-        assert 0.1 - 0.5e-3 - 30e-6 <= to_limit["stop_position"] <= 0.1 - 0.5e-3
+        # a following-error window (0.5 mm) inside soft_max, near it (the latest cycle's
+        # stop: tests/test_retarget.py and tests/test_jog.py check that property)
+        assert 0.1 - 1e-3 < to_limit["stop_position"] <= 0.1 - 0.5e-3
         status = settle(rpc)
         assert (
             status["stop_reason"].startswith("jog: ") and "soft_max 0.1 m" in status["stop_reason"]
