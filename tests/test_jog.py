@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dmcd.errors import PlanningError
-from dmcd.trajectory import Limits, plan, plan_stop
+from dmcd.trajectory import Limits, Trajectory, plan, plan_stop
 from dmcd.trajectory.extent import SoftLimitExcursion, trajectory_inside, trajectory_range
 from dmcd.trajectory.jog import JogReference, plan_jog, plan_velocity
 from tests.trajectory_checks import segment_extremes
@@ -33,8 +33,10 @@ def move_states(draw: st.DrawFn) -> tuple[float, float, float, float]:
     return traj.sample(draw(st.floats(0.0, 1.0)) * traj.duration)
 
 
-def dense_range(traj: JogReference | object, until: float, n: int = 4000) -> tuple[float, float]:
-    xs = [traj.sample(until * i / n)[0] for i in range(n + 1)]  # type: ignore[attr-defined]
+def dense_range(
+    traj: JogReference | Trajectory, until: float, n: int = 4000
+) -> tuple[float, float]:
+    xs = [traj.sample(until * i / n)[0] for i in range(n + 1)]
     return min(xs), max(xs)
 
 
