@@ -7,9 +7,30 @@ timing, then — in what is left of the period — service the socket, answer wa
 send telemetry. On SIGTERM or SIGINT: a move or track in progress ends with a planned
 stop within the limits, then the drives are disabled and stopped; exit 0.
 
-Motion is one of ``hold``, ``move`` (a planned step), ``track`` (a reference function,
-checked every cycle by a :class:`TrackGuard`) and ``stop`` (a planned stop from whatever
-state the reference was in); ``status`` reports it, with why the last motion was cut short.
+Motion is one of ``hold``, ``move`` (a planned step), ``jog`` (to a velocity, held),
+``track`` (a reference function, checked every cycle by a :class:`TrackGuard`), ``stop``
+(a planned stop from whatever state the reference was in) and ``quickstop``; ``status``
+reports it, with why the last motion was cut short.
+
+Switching while moving (a retarget, a jog, a re-plan under new limits): the new plan
+starts from the running reference's exact state at the cycle in which it takes effect,
+so x, v, a and j are continuous across the switch. Such a plan (hundreds of µs in pure
+Python: more than a loaded 1 kHz cycle has to spare) is computed by a planner process
+(:mod:`dmcd.server.planning`) for the state the running reference will have
+:data:`PLAN_LEAD_S` later, and switched in at exactly that cycle; the request is answered
+then. The reference being a known function of time, the predicted state is exact; an
+answer that comes too late, or a reference replaced meanwhile, is planned again for a
+later cycle. Without a planner process (the lockstep tests, a worker that died) the plan
+runs inline for the next cycle.
+
+Downstream of a switch nothing is reset, on purpose: ``ControlLoop.follow`` only swaps
+the reference (the observer, the PID integrators with the friction force they carry, the
+gain schedule's zone stay: the reference is continuous, so the controller's state stays
+right and the torque has no step). The schedule is in its move zone while a reference
+runs, so a retarget mid-move changes no zone; the split judges the error against the new
+target from the switch on; the supervisor's following-error window follows |v_ref|, which
+is continuous; ``settled`` (and with it ``wait settled``) needs the reference to have
+ended, so its timer starts over for the new target.
 """
 
 from __future__ import annotations
@@ -20,6 +41,7 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,10 +61,12 @@ from dmcd.runtime.supervisor import STOP, Fault, Supervisor
 from dmcd.runtime.telemetry import Telemetry
 from dmcd.schema import Config
 from dmcd.server import protocol
+from dmcd.server.planning import Outcome, PlannerProcess, Spec, outcome_of
 from dmcd.server.protocol import Request, RpcError
 from dmcd.server.sdnotify import Notifier
 from dmcd.server.socket_server import DEFERRED, Client, SocketServer
-from dmcd.trajectory import Limits, plan, plan_stop
+from dmcd.trajectory import Limits, Trajectory, plan, plan_stop
+from dmcd.trajectory.jog import JogReference
 from dmcd.trajectory.track import START_VELOCITY_TOLERANCE_M_S, TrackGuard, plan_track
 
 log = structlog.get_logger("dmcd.daemon")
@@ -59,6 +83,13 @@ stay due and are served first in the next cycle, so many clients lower their rat
 the cycle's."""
 GIL_SWITCH_INTERVAL_S = 2e-4
 """While serving: how long another Python thread may keep the GIL from a waiting cycle."""
+PLANNING = frozenset({"move", "jog", "set_limits"})
+PLAN_LEAD_S = 0.02
+"""A plan handed to the planner process takes effect this long after the request (at a
+cycle): the worker's time on a loaded host, and the retarget's latency."""
+MAX_REISSUES = 20
+"""A plan planned again this often (late answers) is computed inline instead."""
+LIMIT_UNITS = {"vmax": "m/s", "amax": "m/s^2", "jmax": "m/s^3", "smax": "m/s^4"}
 WATCHDOG_MAX_SKIPPED_SHARE = 0.5
 """WATCHDOG=1 is withheld when more than this share of the deadlines since the last one
 were skipped: the cycle no longer keeps its period."""
@@ -70,6 +101,30 @@ def default_socket_path() -> str:
     from dmcd.ctl import default_socket
 
     return os.environ.get("DMCD_SOCKET") or default_socket()
+
+
+Planned = Trajectory | JogReference
+State4 = tuple[float, float, float, float]
+Finish = Callable[[Planned, float, State4], dict[str, Any]]
+"""Switches to the plan at the time given, from the state given; returns the result."""
+
+
+@dataclass(eq=False)
+class Job:
+    """A plan from a state, computed by the planner process for the switch at ``t_switch``."""
+
+    client: Client
+    request: Request
+    make_spec: Callable[[], Spec]  # built when sent: with the limits in force then
+    finish: Finish
+    method: str
+    job_id: int = 0
+    t_switch: float = 0.0
+    state: State4 = (0.0, 0.0, 0.0, 0.0)
+    reference: Any = None  # the running reference the state was predicted on
+    ref_t0: float = 0.0
+    outcome: Outcome | None = None
+    reissues: int = 0
 
 
 @dataclass
@@ -100,6 +155,19 @@ class Daemon:
         self.motion = "hold"
         self.track_guard: TrackGuard | None = None
         self.track_end_s = math.inf
+        self.jog: JogReference | None = None  # the running jog (motion "jog")
+        self.jog_stop_s = math.inf  # when the running jog's own planned stop begins
+        self.planner: PlannerProcess | None = None  # plans from a moving state (dmcd run)
+        self.jobs: list[Job] = []  # waiting for the planner; the first one is out
+        self.next_job_id = 0
+        self.asker: tuple[Client, Request] | None = None  # the planning request being run
+        self.plans_offloaded = 0
+        self.plan_reissues = 0
+        self.plans = 0  # planning requests run (move, jog, set_limits), with their cost:
+        self.plan_last_ns = self.plan_worst_ns = 0  # what the window paid for the last one
+        self.last_compute_ns = 0
+        self.cycle_k = 0  # the deadline number of the cycle the core's values are from
+        self.limits: Limits = config.move.limits()  # in force: set_limits lowers them
         self.stop_reason: str | None = None
         self.exit_stop_planned = False
         self.homed = config.daemon.homed_at_start  # the coordinate is known (set_position)
@@ -149,6 +217,12 @@ class Daemon:
     def _serve(self) -> int:
         cfg = self.config
         self.build(RealTimeClock(self.period))
+        # before the real-time set-up: the worker is a fresh interpreter, not FIFO, not locked
+        try:
+            self.planner = PlannerProcess()
+        except Exception as exc:  # no second process: every plan runs inline instead
+            log.warning("no planner process; plans from a moving state run inline",
+                        error=f"{type(exc).__name__}: {exc}")  # fmt: skip
         notify = Notifier()
         report = rt.apply(cfg.daemon.fifo_priority or None, cfg.daemon.lock_memory, True)
         for warning in report.warnings:
@@ -167,6 +241,8 @@ class Daemon:
         finally:
             sys.setswitchinterval(switch_s)
             self.server.close()
+            if self.planner is not None:
+                self.planner.close()
             rt.thaw_gc()
             if not self.exit_stop_planned:
                 notify.stopping("stopping: disabling the drives")
@@ -325,8 +401,11 @@ class Daemon:
         if motion != "hold":
             if not self.moving:
                 self.motion = "hold"
+                self.jog = None
             elif motion == "track":
                 self._guard_track(t)
+            elif motion == "jog" and t >= self.jog_stop_s:
+                self._jog_stopping(t)
         if self._settled():
             if self.settled_since is None:
                 self.settled_since = t
@@ -386,7 +465,10 @@ class Daemon:
             self.runner.cycle(t)
         except Exception as exc:  # the bus, a backend, the core, the supervisor: a fault
             self._internal(exc, "in the cycle", True)
-        self.stats.record(timing.jitter_ns, time.monotonic_ns() - started, timing.skipped)
+        self.last_compute_ns = compute_ns = time.monotonic_ns() - started
+        self.stats.record(timing.jitter_ns, compute_ns, timing.skipped)
+        if self.loop.stepped_at_s == t:  # the core ran on fresh feedback: its values are k's
+            self.cycle_k = timing.k
         try:
             if timing.skipped and self.runner.supervise:
                 streak = self.supervisor.overruns(timing.k, timing.skipped)
@@ -395,6 +477,8 @@ class Daemon:
             self._after_cycle(t)
         except Exception as exc:  # the planner, a fault reaction, the telemetry: a fault
             self._internal(exc, "between cycles", False)
+        if self.jobs:
+            self._poll_jobs()
         try:
             self.server.service(service_until_ns)
         except Exception:  # a bug in the command server: the cycle and recorder go on
@@ -487,13 +571,14 @@ class Daemon:
         if ref is None or not self.moving:
             return {"stopped": True, "position": loop.target_m, "duration": 0.0}
         state = ref.sample(t0 - loop.ref_t0_s)
-        traj = plan_stop(state, limits or self.config.move.limits())
+        traj = plan_stop(state, limits or self.limits)
         remaining = loop.ref_end_s - t0
-        if self.motion in ("move", "stop", "quickstop") and remaining <= traj.duration:
+        if self.motion in ("move", "jog", "stop", "quickstop") and remaining <= traj.duration:
             return {"stopped": False, "position": loop.target_m, "duration": max(remaining, 0.0)}
         loop.follow(traj, t0, traj.duration, traj.end[0])
         self.motion = motion
         self.track_guard = None
+        self.jog = None
         self.stop_reason = reason
         return {"stopped": False, "position": traj.end[0], "duration": traj.duration}
 
@@ -525,6 +610,12 @@ class Daemon:
         handler = getattr(self, "_rpc_" + request.method)
         if request.method != "status":
             self.status_k = -1  # a command may change what status says: build it afresh
+        if request.method in PLANNING:
+            self.asker = (client, request) if client is not None else None
+            try:
+                return self._timed(handler, params)
+            finally:
+                self.asker = None
         if request.method == "wait":
             return handler(client, request, params)
         if request.method in ("subscribe", "unsubscribe"):
@@ -564,10 +655,6 @@ class Daemon:
     def _rpc_move(self, p: dict[str, Any]) -> Any:
         self._require_enabled()
         self._require_homed()
-        if self.moving:
-            raise RpcError(
-                protocol.BUSY, "a move is running; wait for it (retargeting comes later)"
-            )
         d = self.config.daemon
         x1 = p["position"]
         if not d.soft_min_m <= x1 <= d.soft_max_m:
@@ -576,34 +663,273 @@ class Daemon:
                 f"position {x1} m is outside the soft limits [{d.soft_min_m}, {d.soft_max_m}] m",
             )
         limits = self._move_limits(p)
+        if self.moving:  # a retarget from the running reference's state at the switch
+
+            def retarget(traj: Planned, t0: float, state: State4) -> dict[str, Any]:
+                self._switch(traj, t0, traj.duration, x1, "move")
+                return {"from": state[0], "to": x1, "duration": traj.duration, "start": t0,
+                        "retargeted": True}  # fmt: skip
+
+            self._state_now(self.t_s + self.period, "move")  # BUSY in a quick stop
+            return self._plan(
+                lambda: ("move", x1, self._move_limits(p), d.soft_min_m, d.soft_max_m),
+                retarget,
+                "move",
+            )
+        t0 = self.t_s + self.period
         m = self.config.move
         x0 = self.loop.target_m
         try:
             traj = plan(x0, x1, limits, m.profile)
         except ValueError as exc:
             raise RpcError(protocol.INVALID_PARAMS, str(exc)) from exc
-        t0 = self.t_s + self.period
-        self.loop.follow(traj, t0, traj.duration, x1)
-        self.motion = "move"
-        self.stop_reason = None
+        self._switch(traj, t0, traj.duration, x1, "move")
         return {"from": x0, "to": x1, "duration": traj.duration, "start": t0}
 
-    def _move_limits(self, p: dict[str, Any]) -> Limits:
-        """A move's limits: the configuration's, or lower ones the request gives. A limit
-        above the configuration's is refused (−32602, naming the configured maximum),
-        never clipped: the client learns that its move would not run as asked."""
+    def _rpc_jog(self, p: dict[str, Any]) -> Any:
+        self._require_enabled()
+        self._require_homed()
+        limits = self._move_limits(p)
+        v1 = p["velocity"]
+        if abs(v1) > limits.vmax:
+            raise RpcError(
+                protocol.INVALID_PARAMS,
+                f"params.velocity must be in [-{limits.vmax:g}, {limits.vmax:g}] m/s (the vmax "
+                f"in force), got {v1}",
+                {"field": "params.velocity", "min": -limits.vmax, "max": limits.vmax},
+            )
+        self._state_now(self.t_s + self.period, "jog")  # BUSY in a quick stop
+        moving = self.moving
+
+        def started(jog: Planned, t0: float, state: State4) -> dict[str, Any]:
+            assert isinstance(jog, JogReference)
+            self._start_jog(jog, t0)
+            return {"velocity": v1, "start": t0, "ramp": jog.t_cruise_s,
+                    "stop_at": t0 + jog.stop_at_s if jog.stop is not None else None,
+                    "stop_position": jog.end_position, "retargeted": moving}  # fmt: skip
+
+        return self._plan(lambda: self._jog_spec(v1, self._move_limits(p)), started, "jog")
+
+    def _jog_margin_m(self) -> float:
+        """How far inside the soft limits a jog's own stop rests: the following-error
+        window at standstill (the cart may lag or lead its reference that far without a
+        fault; resting closer, a reversal's first millimetres, as the split's preload lets
+        go, can carry the measured cart across the limit: a soft_limit fault)."""
+        d = self.config.daemon
+        return min(self.config.supervisor.min_ferror_m, 0.25 * (d.soft_max_m - d.soft_min_m))
+
+    def _jog_spec(self, v1: float, limits: Limits) -> Spec:
+        d = self.config.daemon
+        margin = self._jog_margin_m()
+        return ("jog", v1, limits, d.soft_min_m + margin, d.soft_max_m - margin, self.period)
+
+    def _start_jog(self, jog: JogReference, t0: float) -> None:
+        self._switch(jog, t0, jog.duration, jog.end_position, "jog")
+        self.jog = jog
+        self.jog_stop_s = t0 + jog.stop_at_s
+
+    def _jog_stopping(self, t: float) -> None:
+        """The jog's own planned stop has begun (planned with the jog): say so."""
+        d = self.config.daemon
+        jog = self.jog
+        assert jog is not None
+        bound = f"soft_max {d.soft_max_m:g} m" if jog.v1 > 0.0 else f"soft_min {d.soft_min_m:g} m"
+        self.motion = "stop"
+        self.jog = None
+        margin_mm = self._jog_margin_m() * 1e3
+        self.stop_reason = (f"jog: the planned stop that rests at {jog.end_position:.6f} m, "
+                            f"{margin_mm:g} mm inside {bound}")  # fmt: skip
+        log.info("jog ends with its planned stop inside the soft limits", t=t,
+                 velocity=jog.v1, rest=jog.end_position, bound=bound)  # fmt: skip
+
+    def _rpc_set_limits(self, p: dict[str, Any]) -> Any:
+        """The speed override: the configuration's limits lowered by the fields given."""
         m = self.config.move
-        limits = {"vmax": m.vmax, "amax": m.amax, "jmax": m.jmax, "smax": m.smax}
-        units = {"vmax": "m/s", "amax": "m/s^2", "jmax": "m/s^3", "smax": "m/s^4"}
-        for name, configured in limits.items():
+        new = self._capped(p, {"vmax": m.vmax, "amax": m.amax, "jmax": m.jmax,
+                               "smax": m.smax}, "set_limits")  # fmt: skip
+        motion = self.motion
+        if not (self.moving and motion in ("move", "jog") and self.state == "moving"):
+            self.limits = new
+            return {"limits": self._limits_dict(), "replanned": None}
+
+        def replanned(planned: Planned, t0: float, state: State4) -> dict[str, Any]:
+            if isinstance(planned, JogReference):
+                self._start_jog(planned, t0)
+            else:
+                self._switch(planned, t0, planned.duration, planned.end[0], "move")
+            self.limits = new
+            return {"limits": self._limits_dict(), "replanned": motion}
+
+        def spec() -> Spec:
+            if self.motion == "jog" and self.jog is not None:
+                return self._jog_spec(max(-new.vmax, min(new.vmax, self.jog.v1)), new)
+            d = self.config.daemon
+            return ("move", self.loop.target_m, new, d.soft_min_m, d.soft_max_m)
+
+        return self._plan(spec, replanned, "set_limits")
+
+    def _limits_dict(self) -> dict[str, float]:
+        lim = self.limits
+        return {"vmax": lim.vmax, "amax": lim.amax, "jmax": lim.jmax, "smax": lim.smax}
+
+    def _plan(self, spec: Callable[[], Spec], finish: Finish, method: str) -> Any:
+        """Plan ``spec`` from the reference's state at the switch, then ``finish``: inline
+        for the next cycle, or by the planner process for a cycle :data:`PLAN_LEAD_S` on
+        (answered when it switches: DEFERRED)."""
+        planner, asker = self.planner, self.asker
+        if planner is None or not planner.alive or asker is None:
+            t0 = self.t_s + self.period
+            state = self._state_now(t0, method)
+            return finish(self._planned(outcome_of(spec(), state)), t0, state)
+        job = Job(asker[0], asker[1], spec, finish, method)
+        self.jobs.append(job)
+        self.plans_offloaded += 1
+        if len(self.jobs) == 1:
+            try:
+                self._issue(job)
+            except Exception:
+                self.jobs.remove(job)
+                raise
+        return DEFERRED
+
+    def _issue(self, job: Job) -> None:
+        """Send ``job`` for the switch at the cycle PLAN_LEAD_S from now, with the state
+        the running reference will have then."""
+        k = round(self.t_s / self.period) + max(2, round(PLAN_LEAD_S / self.period))
+        job.t_switch = k * self.period
+        job.state = self._state_now(job.t_switch, job.method)
+        job.reference, job.ref_t0 = self.loop.reference, self.loop.ref_t0_s
+        job.outcome = None
+        self.next_job_id += 1
+        job.job_id = self.next_job_id
+        assert self.planner is not None
+        spec = job.make_spec()
+        if not self.planner.submit(job.job_id, spec, job.state):
+            job.outcome = outcome_of(spec, job.state)  # the worker is gone: inline
+
+    def _poll_jobs(self) -> None:
+        """After each cycle: take the planner's answer; at the cycle before the switch,
+        switch (and answer), or plan again when too late or the reference has changed."""
+        job = self.jobs[0]
+        planner = self.planner
+        assert planner is not None
+        if job.outcome is None:
+            answer = planner.poll()
+            if answer is not None and answer[0] == job.job_id:
+                job.outcome = answer[1]
+        t0 = self.t_s + self.period
+        eps = 1e-6 * self.period
+        if t0 < job.t_switch - eps:
+            return  # not yet
+        started = time.monotonic_ns()
+        self.status_k = -1
+        try:
+            self._require_enabled()
+            loop = self.loop
+            if not (loop.reference is job.reference and loop.ref_t0_s == job.ref_t0):
+                # a later command (stop, quickstop, disable, a move from rest) came first
+                raise RpcError(protocol.BUSY, f"the motion changed before this {job.method} "
+                               "took effect, so it was not applied; send it again")  # fmt: skip
+            if job.outcome is None or self.t_s >= job.t_switch - eps:
+                # too late (or skipped deadlines past the switch): plan again, later
+                job.reissues += 1
+                self.plan_reissues += 1
+                if job.reissues <= MAX_REISSUES and planner.alive:
+                    self._issue(job)
+                    return
+                state = self._state_now(t0, job.method)
+                result = job.finish(self._planned(outcome_of(job.make_spec(), state)), t0, state)
+            else:
+                result = job.finish(self._planned(job.outcome), job.t_switch, job.state)
+            line = protocol.response(job.request.id, result)
+        except RpcError as exc:
+            line = protocol.error_response(job.request.id, exc)
+        finally:
+            self.plan_last_ns = spent = time.monotonic_ns() - started
+            self.plan_worst_ns = max(self.plan_worst_ns, spent)
+        self.jobs.pop(0)
+        if not job.request.is_notification and job.client in self.server.clients:
+            job.client.send(line)
+        if self.jobs:
+            try:
+                self._issue(self.jobs[0])
+            except RpcError as exc:  # e.g. a quick stop began: every waiting plan refused
+                for other in self.jobs:
+                    if not other.request.is_notification and other.client in self.server.clients:
+                        other.client.send(protocol.error_response(other.request.id, exc))
+                self.jobs.clear()
+
+    def _planned(self, outcome: Outcome) -> Planned:
+        """The plan, or the RpcError that refuses it (-32001 naming the excursion)."""
+        if outcome[0] == "ok":
+            planned: Planned = outcome[1]
+            return planned
+        if outcome[0] == "excursion":
+            _, position, bound, limit = outcome
+            raise RpcError(protocol.OUTSIDE_LIMITS,
+                           f"the path would reach {position:.6g} m, beyond {bound} {limit:g} m",
+                           {"position": position, "limit": bound})  # fmt: skip
+        raise RpcError(protocol.INVALID_PARAMS, str(outcome[1]))
+
+    def _timed(self, handler: Callable[[dict[str, Any]], Any], params: dict[str, Any]) -> Any:
+        """A planning request, its cost counted (status: server.plan_last_us, ...)."""
+        started = time.monotonic_ns()
+        try:
+            return handler(params)
+        finally:
+            self.plans += 1
+            self.plan_last_ns = spent = time.monotonic_ns() - started
+            self.plan_worst_ns = max(self.plan_worst_ns, spent)
+
+    def _state_now(self, t0: float, method: str) -> State4:
+        """The reference's state at ``t0`` (the switching cycle): the running one's, else
+        at rest on the target. BUSY in a quick stop (a fault's reaction is not overridden)."""
+        if self.motion == "quickstop":
+            raise RpcError(protocol.BUSY, f"a quick stop is running; {method} after it")
+        loop = self.loop
+        if loop.reference is None or not self.moving:
+            if loop.reference is not None and t0 >= loop.ref_end_s:
+                return loop.reference.sample(t0 - loop.ref_t0_s)  # where the move rests
+            return (loop.target_m, 0.0, 0.0, 0.0)
+        return loop.reference.sample(t0 - loop.ref_t0_s)
+
+    def _switch(self, reference: Any, t0: float, duration: float, target: float,
+                motion: str) -> None:  # fmt: skip
+        """Follow ``reference`` from the cycle at ``t0``: whatever ran is replaced (its
+        track guard and jog with it)."""
+        self.loop.follow(reference, t0, duration, target)
+        self.motion = motion
+        self.track_guard = None
+        self.track_end_s = math.inf
+        self.jog = None
+        self.jog_stop_s = math.inf
+        self.stop_reason = None
+
+    def _move_limits(self, p: dict[str, Any]) -> Limits:
+        """A move's limits: those in force (``set_limits``), or lower ones the request
+        gives. A limit above the configuration's is refused (−32602, naming the configured
+        maximum), never clipped: the client learns that its move would not run as asked;
+        one between the override and the configuration gets the override's."""
+        f = self.limits
+        asked = self._capped(p, {"vmax": f.vmax, "amax": f.amax, "jmax": f.jmax,
+                                 "smax": f.smax}, "move")  # fmt: skip
+        return Limits(min(asked.vmax, f.vmax), min(asked.amax, f.amax),
+                      min(asked.jmax, f.jmax), min(asked.smax, f.smax))  # fmt: skip
+
+    def _capped(self, p: dict[str, Any], base: dict[str, float], method: str) -> Limits:
+        """``base`` with the fields ``p`` gives, each refused above the configuration's."""
+        m = self.config.move
+        limits = dict(base)
+        for name in limits:
             asked = p[name]
             if asked is None:
                 continue
+            configured = getattr(m, name)
             if asked > configured:
                 raise RpcError(
                     protocol.INVALID_PARAMS,
-                    f"params.{name} must be at most move.{name} = {configured} {units[name]} "
-                    f"(the configuration's), got {asked}",
+                    f"params.{name} must be at most move.{name} = {configured} "
+                    f"{LIMIT_UNITS[name]} (the configuration's), got {asked}",
                     {"field": f"params.{name}", "max": configured},
                 )
             limits[name] = asked
@@ -615,7 +941,7 @@ class Daemon:
         if self.moving:
             raise RpcError(protocol.BUSY, f"a {self.motion} is running; stop it first")
         d = self.config.daemon
-        limits = self.config.move.limits()
+        limits = self.limits
         duration = p["duration"] if p["duration"] is not None else math.inf
         try:
             track = plan_track(p["signal"], p["function"], p["params"], self.loop.target_m,
@@ -813,6 +1139,7 @@ class Daemon:
             "moving": self.moving,
             "motion": self.motion,
             "stop_reason": self.stop_reason,
+            "limits": self._limits_dict(),
             # not while moving: a move just accepted ends the settling of the hold before
             "settled": self.settled_since is not None and not self.moving,
             "homed": self._homed(),
@@ -830,6 +1157,11 @@ class Daemon:
                 "clients": len(self.server.clients),
                 "errors": self.server_errors,
                 "telemetry_deferred": self.telemetry_deferred,
+                "plans": self.plans,
+                "plans_offloaded": self.plans_offloaded,
+                "plan_reissues": self.plan_reissues,
+                "plan_last_us": self.plan_last_ns / 1e3,
+                "plan_worst_us": self.plan_worst_ns / 1e3,
             },
             "internal_errors": self.internal_errors,
             "gc": self.collector.as_dict(),
@@ -845,7 +1177,8 @@ class Daemon:
             "t": self.t_s, "x": loop.x_meas, "v": loop.v_hat, "x_ref": loop.x_ref,
             "v_ref": loop.v_ref, "a_ref": loop.a_ref, "u": loop.u_nm, "tau_a": loop.tau_a_nm,
             "tau_b": loop.tau_b_nm, "preload": loop.preload_nm, "zone": loop.zone,
-            "state": self.state, "jitter_us": self.last_jitter_ns / 1e3,
+            "state": self.state, "jitter_us": self.last_jitter_ns / 1e3, "cycle": self.cycle_k,
+            "compute_us": self.last_compute_ns / 1e3,
         })  # fmt: skip
         return values
 
