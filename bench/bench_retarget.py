@@ -27,7 +27,6 @@ import argparse
 import json
 import random
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -37,33 +36,14 @@ import time
 from pathlib import Path
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout too
 
-class Rpc:
-    def __init__(self, path: Path) -> None:
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        self.sock.settimeout(30.0)
-        self.sock.connect(str(path))
-        self.file = self.sock.makefile("rwb")
-        self.next_id = 0
-
-    def call(self, method: str, **params: Any) -> dict[str, Any]:
-        self.next_id += 1
-        line = {"jsonrpc": "2.0", "id": self.next_id, "method": method, "params": params}
-        self.file.write(json.dumps(line).encode() + b"\n")
-        self.file.flush()
-        while True:
-            doc = json.loads(self.file.readline())
-            if doc.get("id") == self.next_id:
-                return doc  # type: ignore[no-any-return]
-
-    def close(self) -> None:
-        self.file.close()
-        self.sock.close()
+from bench.bench_soak import Rpc
 
 
 class Subscriber:
     def __init__(self, path: Path) -> None:
-        self.rpc = Rpc(path)
+        self.rpc = Rpc(path, timeout_s=30.0)
         self.rows: list[tuple[int, float, float]] = []
         self.rpc.call("subscribe", fields=["cycle", "jitter_us", "compute_us"], rate_hz=1000)
         self.thread = threading.Thread(target=self._read, daemon=True)
@@ -145,7 +125,7 @@ def run(seconds: float, seed: int) -> dict[str, Any]:
                 if proc.poll() is not None or time.monotonic() > deadline:
                     raise RuntimeError("dmcd run did not start")
                 time.sleep(0.05)
-            rpc = Rpc(path)
+            rpc = Rpc(path, timeout_s=30.0)
             rpc.call("move", position=0.05)
             rpc.call("wait", until="settled", timeout=30)
             sub = Subscriber(path)
