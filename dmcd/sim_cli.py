@@ -90,6 +90,7 @@ def run_sim_drives(args: argparse.Namespace) -> int:
         # the simulated cart has its motors mounted as the configuration says
         mirrored=(d.polarity[0] == "reversed", d.polarity[1] == "reversed"),
     )  # fmt: skip
+    sim.wall_clock_syncs = True  # each SYNC a deadline of the master's, stamped by the kernel
     last_frame_wall = last_heartbeat_wall = time.time()  # kernel receive times (wall clock)
     sent_emcy: list[tuple[float, int, bytes]] = []
     send = bus.send

@@ -29,10 +29,10 @@ let it roll under the last torques. Two sources:
   ``open_backend`` sets ``time_source`` to the ``CanopenDrives`` cycle time, t = k·T
   (jumping when deadlines were skipped), so lockstep runs stay exact and repeatable;
 - the wall clock, in a process of its own (``dmcd sim-drives``):
-  ``time_source=time.monotonic`` (:data:`WALL_CLOCK`), quantised to whole periods by the
-  rounding; SYNCs that the process takes late in a burst advance 0 periods each after
-  the first, so simulated time never runs ahead of the wall clock. Call ``idle_tick``
-  when no SYNC came for a while: it catches up to now the same way.
+  ``time_source=time.monotonic`` (:data:`WALL_CLOCK`), or the kernel's receive stamp of
+  each SYNC (``dmcd sim-drives``, with ``wall_clock_syncs``: whole periods by floor, at
+  least one per SYNC, since each is a deadline of the master's sent 0..T after it). Call
+  ``idle_tick`` when no SYNC came for a while: it catches up to now the same way.
 
 Bus faults (python-can's virtual bus has none of its own): ``inject_error_frame`` puts
 one error frame on the bus as Linux SocketCAN delivers it to the master, and
@@ -123,6 +123,13 @@ class SimulatedCart:
         self.lost_frames = 0  # received while the bus was off: never seen by a drive
         self.time_source: TimeSource | None = time_source  # None: one period per SYNC
         self._t0_s: float | None = None  # the source's time at tick 0
+        # SYNCs stamped by the wall clock (a master in another process): each is a
+        # deadline of its own (the master skips deadlines, never sends two for one), sent
+        # 0..T after it. Rounding against the first SYNC's stamp read a SYNC sent less late
+        # than that one as a period early, then the next as two: the same encoder counts
+        # latched twice, then a double step (v̂ glitches, torque chatter). So: whole
+        # periods by floor, and at least one per SYNC
+        self.wall_clock_syncs = False
         self.skipped_periods = 0  # periods that passed with no SYNC (stalls of the master)
         self._started = False
         self._sync_cobs: tuple[int, ...] = ()
@@ -171,7 +178,7 @@ class SimulatedCart:
             return
         cart = self.cart
         clock = self.clock
-        n = self._periods_due()
+        n = self._periods_due(sync=True)
         if self._started and n:
             if n > 1:
                 self._idle(n - 1)  # the master stalled: the drives' own clocks went on
@@ -318,7 +325,7 @@ class SimulatedCart:
         heartbeat consumers (no TPDO: nothing asked for one)."""
         if not self._started:
             return
-        n = self._periods_due()
+        n = self._periods_due(sync=False)
         if n:
             self._idle(n)
 
@@ -328,9 +335,10 @@ class SimulatedCart:
         self.time_source = source
         self._t0_s = None
 
-    def _periods_due(self) -> int:
+    def _periods_due(self, sync: bool) -> int:
         """The periods to advance now: 1 without a time source; else those elapsed since
-        the last advance by the source, whole periods by rounding (0 if none)."""
+        the last advance by the source, whole periods by rounding (0 if none); on the wall
+        clock (``wall_clock_syncs``) see there."""
         source = self.time_source
         if source is None:
             return 1
@@ -341,6 +349,9 @@ class SimulatedCart:
             ticks = clock.ticks + (1 if self._started else 0)
             self._t0_s = now - ticks * clock.period_s
             return 1 if self._started else 0
+        if self.wall_clock_syncs:
+            n = math.floor((now - t0) / clock.period_s + 1e-6) - clock.ticks
+            return max(n, 1) if sync else max(n, 0)
         n = round((now - t0) / clock.period_s) - clock.ticks
         return n if n > 0 else 0
 
