@@ -35,6 +35,7 @@ def _settings(n: int) -> settings:
     return settings(
         max_examples=n,
         derandomize=True,
+        database=None,  # derandomize alone still replays the local example database
         deadline=None,
         suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
     )
@@ -191,6 +192,15 @@ TOUCHING_MOVE = plan(0.0, 0.005, TOUCHING)
         CART,
     )
 )
+# motion below float resolution (a denormal a, j): found by hypothesis; the families'
+# closed forms underflowed (ZeroDivisionError in seed_times)
+@example(
+    (
+        (0.0, 0.0, 1.0320751719793744e-215, 4.543292136720628e-107),
+        80.00000000000001,
+        Limits(vmax=12.649110640673518, amax=2.0, jmax=3.0, smax=100.0),
+    )
+)
 def test_from_a_state_of_a_planned_move_within_all_limits(
     case: tuple[State, float, Limits],
 ) -> None:
@@ -269,6 +279,35 @@ def test_the_fallback_is_a_plan_too(case: tuple[State, float, Limits]) -> None:
     if state[1:] == (0.0, 0.0, 0.0):
         return
     check_plan(from_state._stop_then_go(state, x1, lim), state, x1, lim.as_tuple())
+
+
+BELOW_RESOLUTION = (
+    (0.0, 0.0, 1.0320751719793744e-215, 4.543292136720628e-107),
+    (0.0, 5e-324, 0.0, 0.0),
+    (0.0, -1e-300, 0.0, 0.0),
+    (0.0, 0.0, 5e-324, 0.0),
+    (0.0, 0.0, 0.0, -5e-324),
+    (0.0, 1e-150, 1e-215, 4.5e-107),
+    (0.0, -5e-324, 1e-310, -1e-160),
+    (0.0, 1e-30, -1e-200, 1e-300),
+    (1.0, 1e-25, 1e-25, 1e-25),
+)
+SCALES = (CART, Limits(12.649110640673518, 2.0, 3.0, 100.0), Limits(1e-6, 1e-7, 1e-7, 1e-6))
+
+
+def test_motion_below_float_resolution_plans_from_the_exact_state() -> None:
+    """Denormal v, a or j: a plan from the exact state (the move from rest, to rounding)."""
+    for state in BELOW_RESOLUTION:
+        for lim in SCALES:
+            stop = plan_stop(state, lim)  # the sibling: plan_stop's closed forms underflowed
+            assert stop.start == state
+            for x1 in (state[0] + 80.0, state[0] - 3e-3, state[0] + 1e-9):
+                traj = plan_from_state(state, x1, lim)
+                check_plan(traj, state, x1, lim.as_tuple())
+                assert traj.duration <= stop_then_go(state, x1, lim) * (1.0 + SLACK)
+            # the target at the state: at most a stop, which holds the state or ends at x1
+            traj = plan_from_state(state, state[0], lim)
+            assert traj.start == state and traj.end == (state[0], 0.0, 0.0, 0.0)
 
 
 def test_bad_input_names_the_field() -> None:

@@ -92,6 +92,12 @@ def plan_from_state(state: State, x1: float, limits: Limits) -> Trajectory:
     start: State = (x0, v0, a0, j0)
     if v0 == 0.0 and a0 == 0.0 and j0 == 0.0:
         return plan(x0, x1, limits)
+    if _below_resolution(start, x1, 0.0, limits):  # cheap test first, then with the move
+        move = plan(x0, x1, limits)
+        if _below_resolution(start, x1, move.duration, limits):
+            # the move itself, integrated from the exact state (as plan_stop holds it)
+            pieces = [(seg.snap, seg.duration) for seg in move.segments]
+            return Trajectory.from_pieces(PROFILE, start, pieces, end=(x1, 0.0, 0.0, 0.0))
     try:
         best = _fastest(start, x1, limits)
         if best is None:
@@ -102,6 +108,29 @@ def plan_from_state(state: State, x1: float, limits: Limits) -> Trajectory:
             f"range of exact float arithmetic ({exc}); rescale the limits or the state"
         ) from exc
     return best
+
+
+_RESOLUTION = 2.0**-60  # below half an ulp of any bound: a change that rounds away
+
+
+def _below_resolution(start: State, x1: float, t_move: float, lim: Limits) -> bool:
+    """True when the state's own motion, over the move's time scale, changes none of x, v,
+    a, j by more than 2^-60 of its bound (of max(1, |x|) for x): rest, at float resolution.
+
+    Such states (a = 1e-215, v = 5e-324) underflow the families' closed forms; the move
+    from rest, integrated from the exact state, is then within the bounds to rounding.
+    """
+    x0, v0, a0, j0 = start
+    vmax, amax, jmax, smax = lim.as_tuple()
+    t = t_move + vmax / amax + amax / jmax + jmax / smax  # >= any stop or move involved
+    v, a, j = abs(v0), abs(a0), abs(j0)
+    eps = _RESOLUTION
+    return (
+        j <= eps * jmax
+        and a + j * t <= eps * amax
+        and v + t * (a + 0.5 * j * t) <= eps * vmax
+        and t * (v + t * (0.5 * a + j * t / 6.0)) <= eps * max(1.0, abs(x0), abs(x1))
+    )
 
 
 def _stop_then_go(start: State, x1: float, limits: Limits) -> Trajectory:

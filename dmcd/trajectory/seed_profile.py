@@ -88,7 +88,9 @@ def seed_times(distance: float, vmax: float, amax: float, jmax: float, smax: flo
         # Step 4: cruise for the distance left at the peak velocity.
         a_p = smax * t_d * (t_d + t_j)
         v_p = a_p * (2.0 * t_d + t_j + t_a)
-        t_v = max(length / v_p - (4.0 * t_d + 2.0 * t_j + t_a), 0.0)
+        # v_p underflows to 0 for a speed below float resolution (a stop from v = 5e-324):
+        # no cruise can cover the distance; a caller's end check refuses such a move
+        t_v = max(length / v_p - (4.0 * t_d + 2.0 * t_j + t_a), 0.0) if v_p > 0.0 else math.inf
         binding.append("distance")
     return SeedTimes(t_d, t_j, t_a, t_v, tuple(binding))
 
