@@ -155,7 +155,21 @@ def _stop_then_go(start: State, x1: float, limits: Limits) -> Trajectory:
 class _Frame:
     """The problem in the frame x0 = 0, mirrored so that the target is ahead of the stop."""
 
-    __slots__ = ("a", "amax", "d", "dist", "j", "jmax", "lim", "pre", "smax", "t_hold", "v", "vmax")
+    __slots__ = (
+        "_free",
+        "a",
+        "amax",
+        "d",
+        "dist",
+        "j",
+        "jmax",
+        "lim",
+        "pre",
+        "smax",
+        "t_hold",
+        "v",
+        "vmax",
+    )
 
     def __init__(self, v: float, a: float, j: float, dist: float, lim: Limits) -> None:
         self.lim = lim
@@ -172,6 +186,7 @@ class _Frame:
         self.v, self.a, self.j = v, a, j
         self.dist = dist
         self.t_hold = self.vmax / self.amax  # time scale of a hold at ±amax per unit of p
+        self._free: dict[float, tuple[Plan, float]] = {}  # the root solves' evaluations
 
     def level(self, p: float) -> tuple[float, float]:
         """(c1, hold) for the parameter p: c1 = p within ±amax, beyond it a hold."""
@@ -193,9 +208,12 @@ class _Frame:
 
     def free(self, p: float) -> tuple[Plan, float]:
         """The free family at p: its pieces (after the jerk correction) and end position."""
-        rise, (x, v, a, j) = self.rise(p)
-        rest = _vstop_level(v, a, self.lim)
-        return rise + rest, _run_plan(x, v, a, j, rest)[0]
+        got = self._free.get(p)
+        if got is None:
+            rise, (x, v, a, j) = self.rise(p)
+            rest = _vstop_level(v, a, self.lim)
+            got = self._free[p] = (rise + rest, _run_plan(x, v, a, j, rest)[0])
+        return got
 
     def notch(self, tau: float) -> tuple[Plan, float]:
         """With j < 0: a notch in the jerk (+d tau, -d tau) delays the fall, then the stop."""
@@ -341,36 +359,53 @@ def _vstop_level(v: float, c1: float, lim: Limits) -> Plan:
 def _solve(
     f: Callable[[float], float], lo: float, hi: float, f_lo: float, f_hi: float, tol: float
 ) -> float:
-    """x in [lo, hi] with |f(x)| <= tol, given f(lo) < 0 <= f(hi): Illinois false position
-    with a bisection whenever three steps have not halved the bracket (x(c1) is nearly flat
-    over most of a bracket and steep at one end, where false position alone creeps)."""
+    """x in [lo, hi] with |f(x)| <= tol, given f(lo) < 0 <= f(hi): Brent's method.
+
+    Inverse quadratic interpolation where it makes progress, bisection where it does not
+    (x(c1) is nearly flat over most of a bracket and steep at one end, where false
+    position creeps); never leaves the bracket, stops at its float resolution.
+    """
     if f_hi <= tol:
         return hi
-    side = 0
-    width = hi - lo
-    for it in range(200):
-        if hi - lo <= 4e-16 * max(abs(lo), abs(hi)):
-            break
-        if it % 3 == 0:
-            bisect = hi - lo > 0.5 * width
-            width = hi - lo
+    if -f_lo <= tol:
+        return lo
+    a, fa, b, fb = lo, f_lo, hi, f_hi
+    c, fc = a, fa
+    d = e = b - a
+    for _ in range(200):
+        if (fb > 0.0) == (fc > 0.0):
+            c, fc = a, fa
+            d = e = b - a
+        if abs(fc) < abs(fb):
+            a, b, c = b, c, b
+            fa, fb, fc = fb, fc, fb
+        res = 2.2e-16 * abs(b) + 1e-300  # float resolution at b
+        xm = 0.5 * (c - b)
+        if abs(xm) <= res or abs(fb) <= tol:
+            return b
+        if abs(e) >= res and abs(fa) > abs(fb):
+            sr = fb / fa
+            if a == c:
+                p = 2.0 * xm * sr
+                q = 1.0 - sr
+            else:
+                q = fa / fc
+                r = fb / fc
+                p = sr * (2.0 * xm * q * (q - r) - (b - a) * (r - 1.0))
+                q = (q - 1.0) * (r - 1.0) * (sr - 1.0)
+            if p > 0.0:
+                q = -q
+            p = abs(p)
+            if 2.0 * p < min(3.0 * xm * q - abs(res * q), abs(e * q)):
+                e, d = d, p / q
+            else:
+                d = e = xm
         else:
-            bisect = False
-        x = 0.5 * (lo + hi) if bisect else lo + (hi - lo) * (-f_lo / (f_hi - f_lo))
-        if not lo < x < hi:
-            x = 0.5 * (lo + hi)
-        fx = f(x)
-        if abs(fx) <= tol:
-            return x
-        if fx < 0.0:
-            if side == -1:
-                f_hi *= 0.5
-            lo, f_lo, side = x, fx, -1
-        else:
-            if side == 1:
-                f_lo *= 0.5
-            hi, f_hi, side = x, fx, 1
-    return lo if -f_lo < f_hi else hi
+            d = e = xm
+        a, fa = b, fb
+        b += d if abs(d) > res else math.copysign(res, xm)
+        fb = f(b)
+    return b
 
 
 def _all_roots(f: Callable[[float], float], fr: _Frame, tol: float) -> list[float]:
@@ -449,17 +484,25 @@ def _fastest(start: State, x1: float, lim: Limits) -> Trajectory | None:
                 touch = _solve_touch(fr, scale, tol)
                 if touch is not None:
                     cands.append(fr.pre + touch)
-    trajs = [_build(start, pieces, sign, x1) for pieces in cands]
-    trajs.sort(key=lambda t: t.duration)
+    # fastest first, by the pieces' durations; built and verified only until one passes:
     # within the limits if any candidate is, else within the promised (wider) bounds
-    for traj in trajs:
+    cands.sort(key=_duration)
+    built: list[Trajectory] = []
+    for pieces in cands:
+        traj = _build(start, pieces, sign, x1)
         if _verify(traj, x1, tol_x, lim, (lim.vmax, lim.amax, lim.jmax)):
             return traj
+        built.append(traj)
+    built.sort(key=lambda t: t.duration)
     wider = _promised(start, lim)
-    for traj in trajs:
+    for traj in built:
         if _verify(traj, x1, tol_x, lim, wider):
             return traj
     return None
+
+
+def _duration(pieces: Plan) -> float:
+    return sum(dt for _s, dt, _k in pieces if dt > 0.0)
 
 
 def _solve_touch(fr: _Frame, scale: float, tol: float) -> Plan | None:
