@@ -38,8 +38,8 @@ from dmcd.trajectory.stop import (
     _NOISE,
     Plan,
     _phase2,
+    _ROOT_TOL,
     _root,
-    _solve_plateau,
     _stop_pieces,
     _to_target,
     plan_stop,
@@ -337,15 +337,32 @@ def _vstop_level(v: float, c1: float, lim: Limits) -> Plan:
     rj = jmax / smax
     lim_d = jmax * rj  # the jump at which the jerk bound starts to bind
 
-    def span(delta: float) -> float:
-        """Duration of the minimum-time (c, 0) -> (c ± delta, 0)."""
-        return 2.0 * math.sqrt(delta / smax) if delta <= lim_d else delta / jmax + rj
+    def residual(c: float) -> tuple[float, float]:
+        """d * (end velocity) at plateau c without hold, and its slope in c (for Newton).
 
-    def residual(c: float) -> float:
+        span(delta), the duration of the minimum-time (c, 0) -> (c ± delta, 0), is
+        2 sqrt(delta/smax) up to lim_d, then delta/jmax + rj.
+        """
         c2 = d * c
-        return d * (v + 0.5 * (c1 + c2) * span(abs(c1 - c2))) + 0.5 * c * span(c)
+        diff = c1 - c2
+        delta = abs(diff)
+        if delta <= lim_d:
+            sp_d = 2.0 * math.sqrt(delta / smax)
+            dsp_d = 2.0 / (sp_d * smax) if sp_d > 0.0 else math.inf
+        else:
+            sp_d = delta / jmax + rj
+            dsp_d = 1.0 / jmax
+        if c <= lim_d:
+            sp_c = 2.0 * math.sqrt(c / smax)
+            c_dsp_c = 0.5 * sp_c  # c span'(c) = sqrt(c/smax)
+        else:
+            sp_c = c / jmax + rj
+            c_dsp_c = c / jmax
+        r = d * (v + 0.5 * (c1 + c2) * sp_d) + 0.5 * c * sp_c
+        slope_d = 0.0 if c1 + c2 == 0.0 else (c1 + c2) * dsp_d * (1.0 if diff > 0.0 else -1.0)
+        return r, 0.5 * (sp_d - slope_d + sp_c + c_dsp_c)
 
-    c, hold = _solve_plateau(residual, d * v1, d * c1, amax, vscale)
+    c, hold = _level_plateau(residual, d * v1, d * c1, amax, vscale)
     phase1 = _to_target(c1, 0.0, d * c, smax, jmax)
     out: Plan = [(s, dt, None) for s, dt in phase1]
     if hold > 0.0 and out:
@@ -354,6 +371,65 @@ def _vstop_level(v: float, c1: float, lim: Limits) -> Plan:
         out.append((0.0, hold, (d * c, 0.0)))
     out += [(s, dt, None) for s, dt in _phase2(c, d, smax, jmax)]
     return out
+
+
+def _level_plateau(
+    residual: Callable[[float], tuple[float, float]],
+    r0: float,
+    a_ext: float,
+    amax: float,
+    vscale: float,
+) -> tuple[float, float]:
+    """stop._solve_plateau for a residual with its slope: the same brackets, Newton in them."""
+    tol = _ROOT_TOL * vscale
+    knot = min(max(a_ext, 0.0), amax)
+    r_top = residual(amax)[0]
+    if knot > 0.0:
+        r_knot = r_top if knot == amax else residual(knot)[0]
+        if r_knot >= 0.0:
+            return _newton(residual, 0.0, knot, r0, r_knot, tol), 0.0
+        lo, r_lo = knot, r_knot
+    else:
+        lo, r_lo = 0.0, r0
+    if r_top <= 0.0:
+        return amax, -r_top / amax  # full plateau: hold at â for the rest
+    return _newton(residual, lo, amax, r_lo, r_top, tol), 0.0
+
+
+def _newton(
+    f: Callable[[float], tuple[float, float]],
+    lo: float,
+    hi: float,
+    f_lo: float,
+    f_hi: float,
+    tol: float,
+) -> float:
+    """x in [lo, hi] with |f(x)| <= tol, given f(lo) < 0 <= f(hi), f returning (f, f'):
+    Newton inside the bracket, a bisection (in log scale across decades) whenever a step
+    would leave it or has not halved the step before last."""
+    if f_hi <= tol:
+        return hi
+    x = lo + (hi - lo) * (-f_lo / (f_hi - f_lo))  # false position to start
+    if not lo < x < hi:
+        x = 0.5 * (lo + hi)
+    step = prev = hi - lo
+    for _ in range(100):
+        fx, dfx = f(x)
+        if abs(fx) <= tol:
+            return x
+        if fx < 0.0:
+            lo, f_lo = x, fx
+        else:
+            hi, f_hi = x, fx
+        if hi - lo <= 4e-16 * hi:
+            break
+        nx = x - fx / dfx if 0.0 < dfx < math.inf else math.nan
+        prev, step = step, abs(nx - x)
+        if not (lo < nx < hi and 2.0 * step <= prev):
+            nx = math.sqrt(lo) * math.sqrt(hi) if lo > 0.0 and hi > 1e3 * lo else 0.5 * (lo + hi)
+            step = abs(nx - x)
+        x = nx
+    return lo if -f_lo < f_hi else hi
 
 
 def _solve(
