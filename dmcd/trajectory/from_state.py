@@ -36,9 +36,9 @@ from dmcd.trajectory.seed_profile import accel_pieces, seed_times
 from dmcd.trajectory.segments import Segment, State, Trajectory, advance
 from dmcd.trajectory.stop import (
     _NOISE,
+    _ROOT_TOL,
     Plan,
     _phase2,
-    _ROOT_TOL,
     _root,
     _stop_pieces,
     _to_target,
