@@ -37,6 +37,7 @@ from dmcd.trajectory.segments import Segment, State, Trajectory, advance
 from dmcd.trajectory.stop import (
     _NOISE,
     _ROOT_TOL,
+    Pieces,
     Plan,
     _phase2,
     _root,
@@ -164,6 +165,7 @@ class _Frame:
         "j",
         "jmax",
         "lim",
+        "memo",
         "pre",
         "smax",
         "t_hold",
@@ -187,6 +189,7 @@ class _Frame:
         self.dist = dist
         self.t_hold = self.vmax / self.amax  # time scale of a hold at ±amax per unit of p
         self._free: dict[float, tuple[Plan, float]] = {}  # the root solves' evaluations
+        self.memo = [math.nan]  # the last level stop's plateau, a warm start
 
     def level(self, p: float) -> tuple[float, float]:
         """(c1, hold) for the parameter p: c1 = p within ±amax, beyond it a hold."""
@@ -211,9 +214,24 @@ class _Frame:
         got = self._free.get(p)
         if got is None:
             rise, (x, v, a, j) = self.rise(p)
-            rest = _vstop_level(v, a, self.lim)
+            rest = _vstop_level(v, a, self.lim, self.memo)
             got = self._free[p] = (rise + rest, _run_plan(x, v, a, j, rest)[0])
         return got
+
+    def free_x(self, p: float) -> float:
+        """``free(p)[1]`` without the pieces: the end position, integrated in the same order."""
+        c1, hold = self.level(p)
+        x, v, a, j = self.d, self.v, self.a, self.j
+        for s, dt in _to_target(a, j, c1, self.smax, self.jmax):
+            x += dt * (v + dt * (0.5 * a + dt * (j / 6.0 + s * dt / 24.0)))
+            v += dt * (a + dt * (0.5 * j + s * dt / 6.0))
+            a += dt * (j + 0.5 * s * dt)
+            j += s * dt
+        a, j = c1, 0.0
+        if hold > 0.0:
+            x += hold * (v + hold * (0.5 * a + hold * (j / 6.0)))
+            v += hold * (a + hold * (0.5 * j))
+        return _level_x(x, v, c1, self.lim, self.memo)
 
     def notch(self, tau: float) -> tuple[Plan, float]:
         """With j < 0: a notch in the jerk (+d tau, -d tau) delays the fall, then the stop."""
@@ -235,8 +253,7 @@ class _Frame:
             s, dt, _k = move[-1]
             move[-1] = (s, dt, (0.0, 0.0))
         x, v, _a, _j = _run_plan(self.d, self.v, self.a, self.j, move)
-        st = seed_times(math.inf, self.vmax, self.amax, self.jmax, self.smax)
-        dec: Plan = [(-s, dt, None) for s, dt in accel_pieces(self.smax, st.t_d, st.t_j, st.t_a)]
+        dec = _deceleration(self.lim)
         x_end = _run_plan(x, v, 0.0, 0.0, dec)[0]
         if not (v > 0.0 and x_end <= self.dist):
             return None
@@ -296,6 +313,23 @@ class _Frame:
         return rise + down + rest, _run_plan(x, v, a, j, rest)[0]
 
 
+_DECELERATIONS: dict[tuple[float, float, float, float], Plan] = {}
+
+
+def _deceleration(lim: Limits) -> Plan:
+    """The rest-to-rest deceleration from vmax (the seed's pieces), kept per limits: the
+    limits of a controller change rarely, the plans from them every retarget."""
+    key = lim.as_tuple()
+    dec = _DECELERATIONS.get(key)
+    if dec is None:
+        if len(_DECELERATIONS) >= 64:
+            _DECELERATIONS.clear()  # bounded: a sweep over many limits does not grow it
+        st = seed_times(math.inf, *key)
+        dec = [(-s, dt, None) for s, dt in accel_pieces(lim.smax, st.t_d, st.t_j, st.t_a)]
+        _DECELERATIONS[key] = dec
+    return dec
+
+
 def _run_plan(x: float, v: float, a: float, j: float, pieces: Plan) -> State:
     """The state after the pieces; a knot imposes its exact (a, j)."""
     for s, dt, knot in pieces:
@@ -318,21 +352,60 @@ def _vstop(v: float, a: float, j: float, lim: Limits) -> Plan:
     return out
 
 
-def _vstop_level(v: float, c1: float, lim: Limits) -> Plan:
-    """``_vstop(v, c1, 0)`` in closed forms: the stop's plateau root from a level c1.
+def _vstop_level(v: float, c1: float, lim: Limits, memo: list[float]) -> Plan:
+    """``_vstop(v, c1, 0)`` in closed forms: the stop's plateau root from a level c1."""
+    if c1 == 0.0 or v == 0.0:
+        return _vstop(v, c1, 0.0, lim)
+    phase1, level, hold, phase2 = _level_parts(v, c1, lim, memo)
+    out: Plan = [(s, dt, None) for s, dt in phase1]
+    if hold > 0.0 and out:
+        s, dt, _k = out[-1]
+        out[-1] = (s, dt, (level, 0.0))
+        out.append((0.0, hold, (level, 0.0)))
+    out += [(s, dt, None) for s, dt in phase2]
+    return out
+
+
+def _level_x(x: float, v: float, c1: float, lim: Limits, memo: list[float]) -> float:
+    """The end position of ``_vstop_level(v, c1)`` from x, as _run_plan integrates it."""
+    if c1 == 0.0 or v == 0.0:
+        return _run_plan(x, v, c1, 0.0, _vstop(v, c1, 0.0, lim))[0]
+    phase1, level, hold, phase2 = _level_parts(v, c1, lim, memo)
+    a, j = c1, 0.0
+    for s, dt in phase1:
+        x += dt * (v + dt * (0.5 * a + dt * (j / 6.0 + s * dt / 24.0)))
+        v += dt * (a + dt * (0.5 * j + s * dt / 6.0))
+        a += dt * (j + 0.5 * s * dt)
+        j += s * dt
+    if hold > 0.0 and phase1:
+        a, j = level, 0.0
+        x += hold * (v + hold * (0.5 * a + hold * (j / 6.0)))
+        v += hold * (a + hold * (0.5 * j))
+    for s, dt in phase2:
+        x += dt * (v + dt * (0.5 * a + dt * (j / 6.0 + s * dt / 24.0)))
+        v += dt * (a + dt * (0.5 * j + s * dt / 6.0))
+        a += dt * (j + 0.5 * s * dt)
+        j += s * dt
+    return x
+
+
+def _level_parts(
+    v: float, c1: float, lim: Limits, memo: list[float]
+) -> tuple[Pieces, float, float, Pieces]:
+    """(phase 1, plateau level, hold, phase 2) of the stop from (v, c1, 0), c1 and v != 0.
 
     From j = 0 every minimum-time (c1, 0) -> (c2, 0) is point-symmetric, so its velocity
     gain is (c1 + c2)/2 times its duration: the residual costs a few flops, not a path.
+    ``memo[0]`` is the last plateau magnitude found, Newton's start when it is bracketed
+    (a root solve over c1 evaluates nearby stops in turn).
     """
-    if c1 == 0.0 or v == 0.0:
-        return _vstop(v, c1, 0.0, lim)
     amax, jmax, smax = lim.amax, lim.jmax, lim.smax
     stage1 = _to_target(c1, 0.0, 0.0, smax, jmax)
     t1 = stage1[0][1] + stage1[1][1] + (stage1[2][1] if len(stage1) > 2 else 0.0)
     v1 = v + 0.5 * c1 * t1
     vscale = abs(v) + abs(v1) + abs(c1) * t1
     if abs(v1) <= _NOISE * vscale:
-        return [(s, dt, None) for s, dt in stage1]
+        return stage1, 0.0, 0.0, []
     d = -1.0 if v1 > 0.0 else 1.0
     rj = jmax / smax
     lim_d = jmax * rj  # the jump at which the jerk bound starts to bind
@@ -362,15 +435,9 @@ def _vstop_level(v: float, c1: float, lim: Limits) -> Plan:
         slope_d = 0.0 if c1 + c2 == 0.0 else (c1 + c2) * dsp_d * (1.0 if diff > 0.0 else -1.0)
         return r, 0.5 * (sp_d - slope_d + sp_c + c_dsp_c)
 
-    c, hold = _level_plateau(residual, d * v1, d * c1, amax, vscale)
-    phase1 = _to_target(c1, 0.0, d * c, smax, jmax)
-    out: Plan = [(s, dt, None) for s, dt in phase1]
-    if hold > 0.0 and out:
-        s, dt, _k = out[-1]
-        out[-1] = (s, dt, (d * c, 0.0))
-        out.append((0.0, hold, (d * c, 0.0)))
-    out += [(s, dt, None) for s, dt in _phase2(c, d, smax, jmax)]
-    return out
+    c, hold = _level_plateau(residual, d * v1, d * c1, amax, vscale, memo[0])
+    memo[0] = c
+    return _to_target(c1, 0.0, d * c, smax, jmax), d * c, hold, _phase2(c, d, smax, jmax)
 
 
 def _level_plateau(
@@ -379,21 +446,23 @@ def _level_plateau(
     a_ext: float,
     amax: float,
     vscale: float,
+    guess: float,
 ) -> tuple[float, float]:
-    """stop._solve_plateau for a residual with its slope: the same brackets, Newton in them."""
+    """stop._solve_plateau for a residual with its slope: the same brackets, Newton in them
+    (from ``guess`` when it lies in the bracket)."""
     tol = _ROOT_TOL * vscale
     knot = min(max(a_ext, 0.0), amax)
     r_top = residual(amax)[0]
     if knot > 0.0:
         r_knot = r_top if knot == amax else residual(knot)[0]
         if r_knot >= 0.0:
-            return _newton(residual, 0.0, knot, r0, r_knot, tol), 0.0
+            return _newton(residual, 0.0, knot, r0, r_knot, tol, guess), 0.0
         lo, r_lo = knot, r_knot
     else:
         lo, r_lo = 0.0, r0
     if r_top <= 0.0:
         return amax, -r_top / amax  # full plateau: hold at â for the rest
-    return _newton(residual, lo, amax, r_lo, r_top, tol), 0.0
+    return _newton(residual, lo, amax, r_lo, r_top, tol, guess), 0.0
 
 
 def _newton(
@@ -403,16 +472,20 @@ def _newton(
     f_lo: float,
     f_hi: float,
     tol: float,
+    guess: float,
 ) -> float:
     """x in [lo, hi] with |f(x)| <= tol, given f(lo) < 0 <= f(hi), f returning (f, f'):
-    Newton inside the bracket, a bisection (in log scale across decades) whenever a step
-    would leave it or has not halved the step before last."""
+    Newton inside the bracket while |f| at least halves; else false position on the
+    bracket, and a bisection (in log scale across decades) after two such steps."""
     if f_hi <= tol:
         return hi
-    x = lo + (hi - lo) * (-f_lo / (f_hi - f_lo))  # false position to start
+    # the guess, else false position to start (exact for a root decades below hi, lo = 0)
+    warm = lo < guess < hi
+    x = guess if warm else lo + (hi - lo) * (-f_lo / (f_hi - f_lo))
     if not lo < x < hi:
         x = 0.5 * (lo + hi)
-    step = prev = hi - lo
+    f_prev = math.inf
+    fallbacks = 0
     for _ in range(100):
         fx, dfx = f(x)
         if abs(fx) <= tol:
@@ -424,10 +497,22 @@ def _newton(
         if hi - lo <= 4e-16 * hi:
             break
         nx = x - fx / dfx if 0.0 < dfx < math.inf else math.nan
-        prev, step = step, abs(nx - x)
-        if not (lo < nx < hi and 2.0 * step <= prev):
+        if warm and not abs(nx - x) <= 0.1 * abs(x):
+            # the warm start is far from this root: false position, as a cold start would
+            nx = lo + (hi - lo) * (-f_lo / (f_hi - f_lo))
+        elif lo < nx < hi and abs(fx) <= 0.5 * f_prev:
+            fallbacks = 0
+        elif fallbacks < 2:
+            # Newton left the bracket or stalled (tiny steps near a kink of infinite slope)
+            fallbacks += 1
+            nx = lo + (hi - lo) * (-f_lo / (f_hi - f_lo))
+        else:
+            fallbacks = 0
             nx = math.sqrt(lo) * math.sqrt(hi) if lo > 0.0 and hi > 1e3 * lo else 0.5 * (lo + hi)
-            step = abs(nx - x)
+        if not lo < nx < hi:
+            nx = 0.5 * (lo + hi)
+        f_prev = abs(fx)
+        warm = False
         x = nx
     return lo if -f_lo < f_hi else hi
 
@@ -535,7 +620,7 @@ def _fastest(start: State, x1: float, lim: Limits) -> Trajectory | None:
         tol = max(1e-15, min(1e-9, 1e-3 * tol_x / scale))
 
         def resid(p: float) -> float:
-            return (fr.free(p)[1] - fr.dist) / scale
+            return (fr.free_x(p) - fr.dist) / scale
 
         inside = abs(v0) <= lim.vmax and abs(a0) <= lim.amax and abs(j0) <= lim.jmax
         if fr.j < 0.0 and inside:
