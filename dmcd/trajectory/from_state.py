@@ -530,6 +530,27 @@ def _solve(
         return hi
     if -f_lo <= tol:
         return lo
+    # a bracket steep at one end (x(c1) grows like a power of c1 from the other): two
+    # power-law guesses (exponents 3, then 2 or 4.5) from the flat end first
+    beyond = False
+    for n in (3.0, 0.0):
+        flat_lo = -f_lo < 1e-3 * f_hi
+        if not (flat_lo or f_hi < -1e-3 * f_lo):
+            break
+        if n == 0.0:
+            n = 4.5 if beyond else 2.0
+        frac = math.pow(-f_lo / (f_hi - f_lo) if flat_lo else f_hi / (f_hi - f_lo), 1.0 / n)
+        x = lo + (hi - lo) * frac if flat_lo else hi - (hi - lo) * frac
+        if not lo < x < hi:
+            break
+        fx = f(x)
+        if abs(fx) <= tol:
+            return x
+        beyond = (fx < 0.0) == flat_lo  # the root lies further from the flat end
+        if fx < 0.0:
+            lo, f_lo = x, fx
+        else:
+            hi, f_hi = x, fx
     a, fa, b, fb = lo, f_lo, hi, f_hi
     c, fc = a, fa
     d = e = b - a
@@ -560,13 +581,23 @@ def _solve(
             if 2.0 * p < min(3.0 * xm * q - abs(res * q), abs(e * q)):
                 e, d = d, p / q
             else:
-                d = e = xm
+                d = e = _bisect(b, c)
         else:
-            d = e = xm
+            d = e = _bisect(b, c)
         a, fa = b, fb
         b += d if abs(d) > res else math.copysign(res, xm)
         fb = f(b)
     return b
+
+
+def _bisect(b: float, c: float) -> float:
+    """The step from b to the middle of [b, c]: in log scale when the bracket spans decades
+    on one side of zero (a root at 2e-4 in [1e-9, 0.16], x(c1) flat near c1 = 0)."""
+    if b * c > 0.0:
+        small, big = (b, c) if abs(b) < abs(c) else (c, b)
+        if abs(big) > 1e3 * abs(small):
+            return math.copysign(math.sqrt(abs(small)) * math.sqrt(abs(big)), b) - b
+    return 0.5 * (c - b)
 
 
 def _all_roots(f: Callable[[float], float], fr: _Frame, tol: float) -> list[float]:
