@@ -530,27 +530,33 @@ def _solve(
         return hi
     if -f_lo <= tol:
         return lo
-    # a bracket steep at one end (x(c1) grows like a power of c1 from the other): two
-    # power-law guesses (exponents 3, then 2 or 4.5) from the flat end first
-    beyond = False
-    for n in (3.0, 0.0):
-        flat_lo = -f_lo < 1e-3 * f_hi
-        if not (flat_lo or f_hi < -1e-3 * f_lo):
-            break
-        if n == 0.0:
-            n = 4.5 if beyond else 2.0
-        frac = math.pow(-f_lo / (f_hi - f_lo) if flat_lo else f_hi / (f_hi - f_lo), 1.0 / n)
-        x = lo + (hi - lo) * frac if flat_lo else hi - (hi - lo) * frac
-        if not lo < x < hi:
-            break
-        fx = f(x)
-        if abs(fx) <= tol:
-            return x
-        beyond = (fx < 0.0) == flat_lo  # the root lies further from the flat end
-        if fx < 0.0:
-            lo, f_lo = x, fx
-        else:
-            hi, f_hi = x, fx
+    # a bracket steep at one end (x(c1) grows like a power of c1 from the other): secant
+    # steps in log-log scale from the flat end (first exponent 3, then fitted), until the
+    # bracket is narrow; Brent finishes
+    flat_lo = -f_lo < 1e-3 * f_hi
+    if flat_lo or f_hi < -1e-3 * f_lo:
+        x0, f0 = (lo, f_lo) if flat_lo else (hi, f_hi)
+        xr, fr = (hi, f_hi) if flat_lo else (lo, f_lo)  # the reference point of the fit
+        n = 3.0
+        for _ in range(8):
+            x = x0 + (xr - x0) * math.pow(-f0 / (fr - f0), 1.0 / n)
+            if not lo < x < hi:
+                break
+            fx = f(x)
+            if abs(fx) <= tol:
+                return x
+            if fx < 0.0:
+                lo, f_lo = x, fx
+            else:
+                hi, f_hi = x, fx
+            ratio = (fx - f0) / (fr - f0)
+            dist = (x - x0) / (xr - x0)
+            if not (0.0 < ratio < 1.0 and 0.0 < dist < 1.0) or hi - lo <= 1e-3 * abs(x):
+                break
+            n = math.log(ratio) / math.log(dist)
+            if not 0.5 < n < 12.0:
+                break
+            xr, fr = x, fx
     a, fa, b, fb = lo, f_lo, hi, f_hi
     c, fc = a, fa
     d = e = b - a
