@@ -158,6 +158,7 @@ class _Frame:
 
     __slots__ = (
         "_free",
+        "_notch",
         "a",
         "amax",
         "d",
@@ -189,6 +190,7 @@ class _Frame:
         self.dist = dist
         self.t_hold = self.vmax / self.amax  # time scale of a hold at ±amax per unit of p
         self._free: dict[float, tuple[Plan, float]] = {}  # the root solves' evaluations
+        self._notch: dict[float, tuple[Plan, float]] = {}
         self.memo = [math.nan]  # the last level stop's plateau, a warm start
 
     def level(self, p: float) -> tuple[float, float]:
@@ -235,25 +237,35 @@ class _Frame:
 
     def notch(self, tau: float) -> tuple[Plan, float]:
         """With j < 0: a notch in the jerk (+d tau, -d tau) delays the fall, then the stop."""
-        smax = self.smax
-        x, v, a, j = advance(self.d, self.v, self.a, self.j, smax, tau)
-        x, v, a, j = advance(x, v, a, j, -smax, tau)
-        j = self.j  # exactly back on the state's jerk
-        rest = _vstop(v, a, j, self.lim)
-        notch: Plan = [(smax, tau, None), (-smax, tau, (a, j))]
-        return notch + rest, _run_plan(x, v, a, j, rest)[0]
+        got = self._notch.get(tau)
+        if got is None:
+            smax = self.smax
+            x, v, a, j = advance(self.d, self.v, self.a, self.j, smax, tau)
+            x, v, a, j = advance(x, v, a, j, -smax, tau)
+            j = self.j  # exactly back on the state's jerk
+            rest = _vstop(v, a, j, self.lim)
+            notch: Plan = [(smax, tau, None), (-smax, tau, (a, j))]
+            got = self._notch[tau] = (notch + rest, _run_plan(x, v, a, j, rest)[0])
+        return got
 
     def cruise(self) -> tuple[Plan, float, float] | None:
         """The velocity-level move to (vmax, 0, 0) and the deceleration; None if no cruise.
 
         Returns (pieces without the cruise, cruise index, cruise duration).
         """
-        move = _vstop(self.v - self.vmax, self.a, self.j, self.lim)
+        dec = _deceleration(self.lim)
+        v, a, j = self.v, self.a, self.j
+        if v >= 0.0 and a >= 0.0 and a + j * abs(j) / (2.0 * self.smax) >= 0.0:
+            # a stays >= 0 through stage 1, so v >= v0 >= 0 on the move to vmax (plan_stop's
+            # hull): the move gains x >= 0 and the deceleration alone must fit in dist
+            d_dec = _run_plan(0.0, self.vmax, 0.0, 0.0, dec)[0]
+            if self.dist < self.d + d_dec * (1.0 - 1e-9):
+                return None
+        move = _vstop(v - self.vmax, a, j, self.lim)
         if move:
             s, dt, _k = move[-1]
             move[-1] = (s, dt, (0.0, 0.0))
-        x, v, _a, _j = _run_plan(self.d, self.v, self.a, self.j, move)
-        dec = _deceleration(self.lim)
+        x, v, _a, _j = _run_plan(self.d, v, a, j, move)
         x_end = _run_plan(x, v, 0.0, 0.0, dec)[0]
         if not (v > 0.0 and x_end <= self.dist):
             return None
