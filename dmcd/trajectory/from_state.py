@@ -542,11 +542,11 @@ def _solve(
         return hi
     if -f_lo <= tol:
         return lo
-    # a bracket steep at one end (x(c1) grows like a power of c1 from the other): secant
-    # steps in log-log scale from the flat end (first exponent 3, then fitted), until the
-    # bracket is narrow; Brent finishes
-    flat_lo = -f_lo < 1e-3 * f_hi
-    if flat_lo or f_hi < -1e-3 * f_lo:
+    # a bracket steeper at one end (x(c1) grows like a power of c1 from the other): secant
+    # steps in log-log scale from the flatter end (first exponent 3, then fitted), while
+    # they stay in the bracket and the fit is sane; Brent finishes
+    flat_lo = -f_lo < 0.3 * f_hi
+    if flat_lo or f_hi < -0.3 * f_lo:
         x0, f0 = (lo, f_lo) if flat_lo else (hi, f_hi)
         xr, fr = (hi, f_hi) if flat_lo else (lo, f_lo)  # the reference point of the fit
         n = 3.0
