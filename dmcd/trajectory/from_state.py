@@ -19,9 +19,15 @@ where the target lies ahead of the planned stop:
 * the planned stop followed by the rest-to-rest move (always feasible), used only when
   no family verifies.
 
-Every candidate is integrated, its bounds checked at its analytic extrema and its end at
-rest on the target checked; the fastest that passes is returned. Held against the LP
-bound from the state in tests/test_from_state_lp.py (within 0.5 %).
+Candidates are ordered by the sum of their pieces' durations; fastest first, each is
+integrated, its bounds checked at its analytic extrema and its end at rest on the target
+checked, and the first that passes is returned. Held against the LP bound from the state
+in tests/test_from_state_lp.py (within 0.5 %).
+
+Cost: the root solves dominate (an evaluation of the free family is one closed-form
+level stop with a warm-started Newton inside). Brackets steep at one end start with
+secant steps in log-log scale, then Brent's method; the solves evaluate end positions
+only, and the pieces are built for the roots alone.
 """
 
 from __future__ import annotations
