@@ -153,3 +153,28 @@ def test_plan_from_state_is_within_half_a_percent_of_lp(case: Case) -> None:
     bound = lp_bound(case)
     assert ours <= bound * (1.0 + MARGIN), (ours, bound, ours / bound)
     assert ours >= bound * (1.0 - FLOOR), (ours, bound, ours / bound)
+
+
+def test_a_free_root_the_earlier_root_search_missed() -> None:
+    """A state (10,000-state set of tests/test_from_state.py, seed 12, #2384) where the
+    free family's root search of an earlier version returned a plan 22 % slower than the LP."""
+    state = (
+        0.014328909889898598,
+        0.00025172310110755237,
+        -0.001724743297899821,
+        0.006405209045382065,
+    )
+    x1 = 0.014354796608351561
+    lim = Limits(
+        vmax=0.020168541373402762,
+        amax=0.03430063725563572,
+        jmax=0.006405209045382065,
+        smax=0.023689681337329512,
+    )
+    traj = plan_from_state(state, x1, lim)
+    for name, peak, bound in zip("vajs", segment_extremes(traj), lim.as_tuple(), strict=True):
+        assert peak <= bound * (1.0 + REL), f"|{name}| peak {peak!r} > bound {bound!r}"
+    t_hi = 2.0 * traj.duration  # a feasible horizon for the LP to start above
+    bound_s = float(lp_min_time_from(state, x1, lim.as_tuple(), t_hi=t_hi, n=GRID).duration)
+    assert traj.duration <= bound_s * (1.0 + MARGIN), (traj.duration, bound_s)
+    assert traj.duration >= bound_s * (1.0 - FLOOR), (traj.duration, bound_s)

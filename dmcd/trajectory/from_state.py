@@ -81,7 +81,8 @@ def plan_from_state(state: State, x1: float, limits: Limits) -> Trajectory:
 
     Every returned family plan has been checked against these bounds at its analytic
     extrema; the stop-then-go fallback carries plan_stop's and plan's own guarantees.
-    Cost: pure Python floats, about 0.5 ms median (``python -m tests.test_from_state``).
+    Cost: pure Python floats, about 0.35 ms median and 1.1 ms p99 on a shared 2-core VM
+    (``python bench/bench_from_state.py``).
     Raises PlanningError naming the field for bad input, and when the numbers leave the
     range where a float plan is exact.
     """
