@@ -19,9 +19,15 @@ where the target lies ahead of the planned stop:
 * the planned stop followed by the rest-to-rest move (always feasible), used only when
   no family verifies.
 
-Every candidate is integrated, its bounds checked at its analytic extrema and its end at
-rest on the target checked; the fastest that passes is returned. Held against the LP
-bound from the state in tests/test_from_state_lp.py (within 0.5 %).
+Candidates are ordered by the sum of their pieces' durations; fastest first, each is
+integrated, its bounds checked at its analytic extrema and its end at rest on the target
+checked, and the first that passes is returned. Held against the LP bound from the state
+in tests/test_from_state_lp.py (within 0.5 %).
+
+Cost: the root solves dominate (an evaluation of the free family is one closed-form
+level stop with a warm-started Newton inside). Brackets steep at one end start with
+secant steps in log-log scale, then Brent's method; the solves evaluate end positions
+only, and the pieces are built for the roots alone.
 """
 
 from __future__ import annotations
@@ -36,10 +42,11 @@ from dmcd.trajectory.seed_profile import accel_pieces, seed_times
 from dmcd.trajectory.segments import Segment, State, Trajectory, advance
 from dmcd.trajectory.stop import (
     _NOISE,
+    _ROOT_TOL,
+    Pieces,
     Plan,
     _phase2,
     _root,
-    _solve_plateau,
     _stop_pieces,
     _to_target,
     plan_stop,
@@ -74,7 +81,8 @@ def plan_from_state(state: State, x1: float, limits: Limits) -> Trajectory:
 
     Every returned family plan has been checked against these bounds at its analytic
     extrema; the stop-then-go fallback carries plan_stop's and plan's own guarantees.
-    Cost: pure Python floats, about 0.5 ms median (``python -m tests.test_from_state``).
+    Cost: pure Python floats, about 0.35 ms median and 1.1 ms p99 on a shared 2-core VM
+    (``python bench/bench_from_state.py``).
     Raises PlanningError naming the field for bad input, and when the numbers leave the
     range where a float plan is exact.
     """
@@ -92,6 +100,12 @@ def plan_from_state(state: State, x1: float, limits: Limits) -> Trajectory:
     start: State = (x0, v0, a0, j0)
     if v0 == 0.0 and a0 == 0.0 and j0 == 0.0:
         return plan(x0, x1, limits)
+    if _below_resolution(start, x1, 0.0, limits):  # cheap test first, then with the move
+        move = plan(x0, x1, limits)
+        if _below_resolution(start, x1, move.duration, limits):
+            # the move itself, integrated from the exact state (as plan_stop holds it)
+            pieces = [(seg.snap, seg.duration) for seg in move.segments]
+            return Trajectory.from_pieces(PROFILE, start, pieces, end=(x1, 0.0, 0.0, 0.0))
     try:
         best = _fastest(start, x1, limits)
         if best is None:
@@ -102,6 +116,29 @@ def plan_from_state(state: State, x1: float, limits: Limits) -> Trajectory:
             f"range of exact float arithmetic ({exc}); rescale the limits or the state"
         ) from exc
     return best
+
+
+_RESOLUTION = 2.0**-60  # below half an ulp of any bound: a change that rounds away
+
+
+def _below_resolution(start: State, x1: float, t_move: float, lim: Limits) -> bool:
+    """True when the state's own motion, over the move's time scale, changes none of x, v,
+    a, j by more than 2^-60 of its bound (of max(1, |x|) for x): rest, at float resolution.
+
+    Such states (a = 1e-215, v = 5e-324) underflow the families' closed forms; the move
+    from rest, integrated from the exact state, is then within the bounds to rounding.
+    """
+    x0, v0, a0, j0 = start
+    vmax, amax, jmax, smax = lim.as_tuple()
+    t = t_move + vmax / amax + amax / jmax + jmax / smax  # >= any stop or move involved
+    v, a, j = abs(v0), abs(a0), abs(j0)
+    eps = _RESOLUTION
+    return (
+        j <= eps * jmax
+        and a + j * t <= eps * amax
+        and v + t * (a + 0.5 * j * t) <= eps * vmax
+        and t * (v + t * (0.5 * a + j * t / 6.0)) <= eps * max(1.0, abs(x0), abs(x1))
+    )
 
 
 def _stop_then_go(start: State, x1: float, limits: Limits) -> Trajectory:
@@ -126,7 +163,23 @@ def _stop_then_go(start: State, x1: float, limits: Limits) -> Trajectory:
 class _Frame:
     """The problem in the frame x0 = 0, mirrored so that the target is ahead of the stop."""
 
-    __slots__ = ("a", "amax", "d", "dist", "j", "jmax", "lim", "pre", "smax", "t_hold", "v", "vmax")
+    __slots__ = (
+        "_free",
+        "_notch",
+        "a",
+        "amax",
+        "d",
+        "dist",
+        "j",
+        "jmax",
+        "lim",
+        "memo",
+        "pre",
+        "smax",
+        "t_hold",
+        "v",
+        "vmax",
+    )
 
     def __init__(self, v: float, a: float, j: float, dist: float, lim: Limits) -> None:
         self.lim = lim
@@ -143,6 +196,9 @@ class _Frame:
         self.v, self.a, self.j = v, a, j
         self.dist = dist
         self.t_hold = self.vmax / self.amax  # time scale of a hold at ±amax per unit of p
+        self._free: dict[float, tuple[Plan, float]] = {}  # the root solves' evaluations
+        self._notch: dict[float, tuple[Plan, float]] = {}
+        self.memo = [math.nan]  # the last level stop's plateau, a warm start
 
     def level(self, p: float) -> tuple[float, float]:
         """(c1, hold) for the parameter p: c1 = p within ±amax, beyond it a hold."""
@@ -164,32 +220,59 @@ class _Frame:
 
     def free(self, p: float) -> tuple[Plan, float]:
         """The free family at p: its pieces (after the jerk correction) and end position."""
-        rise, (x, v, a, j) = self.rise(p)
-        rest = _vstop_level(v, a, self.lim)
-        return rise + rest, _run_plan(x, v, a, j, rest)[0]
+        got = self._free.get(p)
+        if got is None:
+            rise, (x, v, a, j) = self.rise(p)
+            rest = _vstop_level(v, a, self.lim, self.memo)
+            got = self._free[p] = (rise + rest, _run_plan(x, v, a, j, rest)[0])
+        return got
+
+    def free_x(self, p: float) -> float:
+        """``free(p)[1]`` without the pieces: the end position, integrated in the same order."""
+        c1, hold = self.level(p)
+        x, v, a, j = self.d, self.v, self.a, self.j
+        for s, dt in _to_target(a, j, c1, self.smax, self.jmax):
+            x += dt * (v + dt * (0.5 * a + dt * (j / 6.0 + s * dt / 24.0)))
+            v += dt * (a + dt * (0.5 * j + s * dt / 6.0))
+            a += dt * (j + 0.5 * s * dt)
+            j += s * dt
+        a, j = c1, 0.0
+        if hold > 0.0:
+            x += hold * (v + hold * (0.5 * a + hold * (j / 6.0)))
+            v += hold * (a + hold * (0.5 * j))
+        return _level_x(x, v, c1, self.lim, self.memo)
 
     def notch(self, tau: float) -> tuple[Plan, float]:
         """With j < 0: a notch in the jerk (+d tau, -d tau) delays the fall, then the stop."""
-        smax = self.smax
-        x, v, a, j = advance(self.d, self.v, self.a, self.j, smax, tau)
-        x, v, a, j = advance(x, v, a, j, -smax, tau)
-        j = self.j  # exactly back on the state's jerk
-        rest = _vstop(v, a, j, self.lim)
-        notch: Plan = [(smax, tau, None), (-smax, tau, (a, j))]
-        return notch + rest, _run_plan(x, v, a, j, rest)[0]
+        got = self._notch.get(tau)
+        if got is None:
+            smax = self.smax
+            x, v, a, j = advance(self.d, self.v, self.a, self.j, smax, tau)
+            x, v, a, j = advance(x, v, a, j, -smax, tau)
+            j = self.j  # exactly back on the state's jerk
+            rest = _vstop(v, a, j, self.lim)
+            notch: Plan = [(smax, tau, None), (-smax, tau, (a, j))]
+            got = self._notch[tau] = (notch + rest, _run_plan(x, v, a, j, rest)[0])
+        return got
 
     def cruise(self) -> tuple[Plan, float, float] | None:
         """The velocity-level move to (vmax, 0, 0) and the deceleration; None if no cruise.
 
         Returns (pieces without the cruise, cruise index, cruise duration).
         """
-        move = _vstop(self.v - self.vmax, self.a, self.j, self.lim)
+        dec = _deceleration(self.lim)
+        v, a, j = self.v, self.a, self.j
+        if v >= 0.0 and a >= 0.0 and a + j * abs(j) / (2.0 * self.smax) >= 0.0:
+            # a stays >= 0 through stage 1, so v >= v0 >= 0 on the move to vmax (plan_stop's
+            # hull): the move gains x >= 0 and the deceleration alone must fit in dist
+            d_dec = _run_plan(0.0, self.vmax, 0.0, 0.0, dec)[0]
+            if self.dist < self.d + d_dec * (1.0 - 1e-9):
+                return None
+        move = _vstop(v - self.vmax, a, j, self.lim)
         if move:
             s, dt, _k = move[-1]
             move[-1] = (s, dt, (0.0, 0.0))
-        x, v, _a, _j = _run_plan(self.d, self.v, self.a, self.j, move)
-        st = seed_times(math.inf, self.vmax, self.amax, self.jmax, self.smax)
-        dec: Plan = [(-s, dt, None) for s, dt in accel_pieces(self.smax, st.t_d, st.t_j, st.t_a)]
+        x, v, _a, _j = _run_plan(self.d, v, a, j, move)
         x_end = _run_plan(x, v, 0.0, 0.0, dec)[0]
         if not (v > 0.0 and x_end <= self.dist):
             return None
@@ -249,6 +332,23 @@ class _Frame:
         return rise + down + rest, _run_plan(x, v, a, j, rest)[0]
 
 
+_DECELERATIONS: dict[tuple[float, float, float, float], Plan] = {}
+
+
+def _deceleration(lim: Limits) -> Plan:
+    """The rest-to-rest deceleration from vmax (the seed's pieces), kept per limits: the
+    limits of a controller change rarely, the plans from them every retarget."""
+    key = lim.as_tuple()
+    dec = _DECELERATIONS.get(key)
+    if dec is None:
+        if len(_DECELERATIONS) >= 64:
+            _DECELERATIONS.clear()  # bounded: a sweep over many limits does not grow it
+        st = seed_times(math.inf, *key)
+        dec = [(-s, dt, None) for s, dt in accel_pieces(lim.smax, st.t_d, st.t_j, st.t_a)]
+        _DECELERATIONS[key] = dec
+    return dec
+
+
 def _run_plan(x: float, v: float, a: float, j: float, pieces: Plan) -> State:
     """The state after the pieces; a knot imposes its exact (a, j)."""
     for s, dt, knot in pieces:
@@ -271,77 +371,258 @@ def _vstop(v: float, a: float, j: float, lim: Limits) -> Plan:
     return out
 
 
-def _vstop_level(v: float, c1: float, lim: Limits) -> Plan:
-    """``_vstop(v, c1, 0)`` in closed forms: the stop's plateau root from a level c1.
+def _vstop_level(v: float, c1: float, lim: Limits, memo: list[float]) -> Plan:
+    """``_vstop(v, c1, 0)`` in closed forms: the stop's plateau root from a level c1."""
+    if c1 == 0.0 or v == 0.0:
+        return _vstop(v, c1, 0.0, lim)
+    phase1, level, hold, phase2 = _level_parts(v, c1, lim, memo)
+    out: Plan = [(s, dt, None) for s, dt in phase1]
+    if hold > 0.0 and out:
+        s, dt, _k = out[-1]
+        out[-1] = (s, dt, (level, 0.0))
+        out.append((0.0, hold, (level, 0.0)))
+    out += [(s, dt, None) for s, dt in phase2]
+    return out
+
+
+def _level_x(x: float, v: float, c1: float, lim: Limits, memo: list[float]) -> float:
+    """The end position of ``_vstop_level(v, c1)`` from x, as _run_plan integrates it."""
+    if c1 == 0.0 or v == 0.0:
+        return _run_plan(x, v, c1, 0.0, _vstop(v, c1, 0.0, lim))[0]
+    phase1, level, hold, phase2 = _level_parts(v, c1, lim, memo)
+    a, j = c1, 0.0
+    for s, dt in phase1:
+        x += dt * (v + dt * (0.5 * a + dt * (j / 6.0 + s * dt / 24.0)))
+        v += dt * (a + dt * (0.5 * j + s * dt / 6.0))
+        a += dt * (j + 0.5 * s * dt)
+        j += s * dt
+    if hold > 0.0 and phase1:
+        a, j = level, 0.0
+        x += hold * (v + hold * (0.5 * a + hold * (j / 6.0)))
+        v += hold * (a + hold * (0.5 * j))
+    for s, dt in phase2:
+        x += dt * (v + dt * (0.5 * a + dt * (j / 6.0 + s * dt / 24.0)))
+        v += dt * (a + dt * (0.5 * j + s * dt / 6.0))
+        a += dt * (j + 0.5 * s * dt)
+        j += s * dt
+    return x
+
+
+def _level_parts(
+    v: float, c1: float, lim: Limits, memo: list[float]
+) -> tuple[Pieces, float, float, Pieces]:
+    """(phase 1, plateau level, hold, phase 2) of the stop from (v, c1, 0), c1 and v != 0.
 
     From j = 0 every minimum-time (c1, 0) -> (c2, 0) is point-symmetric, so its velocity
     gain is (c1 + c2)/2 times its duration: the residual costs a few flops, not a path.
+    ``memo[0]`` is the last plateau magnitude found, Newton's start when it is bracketed
+    (a root solve over c1 evaluates nearby stops in turn).
     """
-    if c1 == 0.0 or v == 0.0:
-        return _vstop(v, c1, 0.0, lim)
     amax, jmax, smax = lim.amax, lim.jmax, lim.smax
     stage1 = _to_target(c1, 0.0, 0.0, smax, jmax)
     t1 = stage1[0][1] + stage1[1][1] + (stage1[2][1] if len(stage1) > 2 else 0.0)
     v1 = v + 0.5 * c1 * t1
     vscale = abs(v) + abs(v1) + abs(c1) * t1
     if abs(v1) <= _NOISE * vscale:
-        return [(s, dt, None) for s, dt in stage1]
+        return stage1, 0.0, 0.0, []
     d = -1.0 if v1 > 0.0 else 1.0
     rj = jmax / smax
     lim_d = jmax * rj  # the jump at which the jerk bound starts to bind
 
-    def span(delta: float) -> float:
-        """Duration of the minimum-time (c, 0) -> (c ± delta, 0)."""
-        return 2.0 * math.sqrt(delta / smax) if delta <= lim_d else delta / jmax + rj
+    def residual(c: float) -> tuple[float, float]:
+        """d * (end velocity) at plateau c without hold, and its slope in c (for Newton).
 
-    def residual(c: float) -> float:
+        span(delta), the duration of the minimum-time (c, 0) -> (c ± delta, 0), is
+        2 sqrt(delta/smax) up to lim_d, then delta/jmax + rj.
+        """
         c2 = d * c
-        return d * (v + 0.5 * (c1 + c2) * span(abs(c1 - c2))) + 0.5 * c * span(c)
+        diff = c1 - c2
+        delta = abs(diff)
+        if delta <= lim_d:
+            sp_d = 2.0 * math.sqrt(delta / smax)
+            dsp_d = 2.0 / (sp_d * smax) if sp_d > 0.0 else math.inf
+        else:
+            sp_d = delta / jmax + rj
+            dsp_d = 1.0 / jmax
+        if c <= lim_d:
+            sp_c = 2.0 * math.sqrt(c / smax)
+            c_dsp_c = 0.5 * sp_c  # c span'(c) = sqrt(c/smax)
+        else:
+            sp_c = c / jmax + rj
+            c_dsp_c = c / jmax
+        r = d * (v + 0.5 * (c1 + c2) * sp_d) + 0.5 * c * sp_c
+        slope_d = 0.0 if c1 + c2 == 0.0 else (c1 + c2) * dsp_d * (1.0 if diff > 0.0 else -1.0)
+        return r, 0.5 * (sp_d - slope_d + sp_c + c_dsp_c)
 
-    c, hold = _solve_plateau(residual, d * v1, d * c1, amax, vscale)
-    phase1 = _to_target(c1, 0.0, d * c, smax, jmax)
-    out: Plan = [(s, dt, None) for s, dt in phase1]
-    if hold > 0.0 and out:
-        s, dt, _k = out[-1]
-        out[-1] = (s, dt, (d * c, 0.0))
-        out.append((0.0, hold, (d * c, 0.0)))
-    out += [(s, dt, None) for s, dt in _phase2(c, d, smax, jmax)]
-    return out
+    c, hold = _level_plateau(residual, d * v1, d * c1, amax, vscale, memo[0])
+    memo[0] = c
+    return _to_target(c1, 0.0, d * c, smax, jmax), d * c, hold, _phase2(c, d, smax, jmax)
+
+
+def _level_plateau(
+    residual: Callable[[float], tuple[float, float]],
+    r0: float,
+    a_ext: float,
+    amax: float,
+    vscale: float,
+    guess: float,
+) -> tuple[float, float]:
+    """stop._solve_plateau for a residual with its slope: the same brackets, Newton in them
+    (from ``guess`` when it lies in the bracket)."""
+    tol = _ROOT_TOL * vscale
+    knot = min(max(a_ext, 0.0), amax)
+    r_top = residual(amax)[0]
+    if knot > 0.0:
+        r_knot = r_top if knot == amax else residual(knot)[0]
+        if r_knot >= 0.0:
+            return _newton(residual, 0.0, knot, r0, r_knot, tol, guess), 0.0
+        lo, r_lo = knot, r_knot
+    else:
+        lo, r_lo = 0.0, r0
+    if r_top <= 0.0:
+        return amax, -r_top / amax  # full plateau: hold at â for the rest
+    return _newton(residual, lo, amax, r_lo, r_top, tol, guess), 0.0
+
+
+def _newton(
+    f: Callable[[float], tuple[float, float]],
+    lo: float,
+    hi: float,
+    f_lo: float,
+    f_hi: float,
+    tol: float,
+    guess: float,
+) -> float:
+    """x in [lo, hi] with |f(x)| <= tol, given f(lo) < 0 <= f(hi), f returning (f, f'):
+    Newton inside the bracket while |f| at least halves; else false position on the
+    bracket, and a bisection (in log scale across decades) after two such steps."""
+    if f_hi <= tol:
+        return hi
+    # the guess, else false position to start (exact for a root decades below hi, lo = 0)
+    warm = lo < guess < hi
+    x = guess if warm else lo + (hi - lo) * (-f_lo / (f_hi - f_lo))
+    if not lo < x < hi:
+        x = 0.5 * (lo + hi)
+    f_prev = math.inf
+    fallbacks = 0
+    for _ in range(100):
+        fx, dfx = f(x)
+        if abs(fx) <= tol:
+            return x
+        if fx < 0.0:
+            lo, f_lo = x, fx
+        else:
+            hi, f_hi = x, fx
+        if hi - lo <= 4e-16 * hi:
+            break
+        nx = x - fx / dfx if 0.0 < dfx < math.inf else math.nan
+        if warm and not abs(nx - x) <= 0.1 * abs(x):
+            # the warm start is far from this root: false position, as a cold start would
+            nx = lo + (hi - lo) * (-f_lo / (f_hi - f_lo))
+        elif lo < nx < hi and abs(fx) <= 0.5 * f_prev:
+            fallbacks = 0
+        elif fallbacks < 2:
+            # Newton left the bracket or stalled (tiny steps near a kink of infinite slope)
+            fallbacks += 1
+            nx = lo + (hi - lo) * (-f_lo / (f_hi - f_lo))
+        else:
+            fallbacks = 0
+            nx = math.sqrt(lo) * math.sqrt(hi) if lo > 0.0 and hi > 1e3 * lo else 0.5 * (lo + hi)
+        if not lo < nx < hi:
+            nx = 0.5 * (lo + hi)
+        f_prev = abs(fx)
+        warm = False
+        x = nx
+    return lo if -f_lo < f_hi else hi
 
 
 def _solve(
     f: Callable[[float], float], lo: float, hi: float, f_lo: float, f_hi: float, tol: float
 ) -> float:
-    """x in [lo, hi] with |f(x)| <= tol, given f(lo) < 0 <= f(hi): Illinois false position
-    with a bisection whenever three steps have not halved the bracket (x(c1) is nearly flat
-    over most of a bracket and steep at one end, where false position alone creeps)."""
+    """x in [lo, hi] with |f(x)| <= tol, given f(lo) < 0 <= f(hi): Brent's method.
+
+    Inverse quadratic interpolation where it makes progress, bisection where it does not
+    (x(c1) is nearly flat over most of a bracket and steep at one end, where false
+    position creeps); never leaves the bracket, stops at its float resolution.
+    """
     if f_hi <= tol:
         return hi
-    side = 0
-    width = hi - lo
-    for it in range(200):
-        if hi - lo <= 4e-16 * max(abs(lo), abs(hi)):
-            break
-        if it % 3 == 0:
-            bisect = hi - lo > 0.5 * width
-            width = hi - lo
+    if -f_lo <= tol:
+        return lo
+    # a bracket steeper at one end (x(c1) grows like a power of c1 from the other): secant
+    # steps in log-log scale from the flatter end (first exponent 3, then fitted), while
+    # they stay in the bracket and the fit is sane; Brent finishes
+    flat_lo = -f_lo < 0.3 * f_hi
+    if flat_lo or f_hi < -0.3 * f_lo:
+        x0, f0 = (lo, f_lo) if flat_lo else (hi, f_hi)
+        xr, fr = (hi, f_hi) if flat_lo else (lo, f_lo)  # the reference point of the fit
+        n = 3.0
+        for _ in range(8):
+            x = x0 + (xr - x0) * math.pow(-f0 / (fr - f0), 1.0 / n)
+            if not lo < x < hi:
+                break
+            fx = f(x)
+            if abs(fx) <= tol:
+                return x
+            if fx < 0.0:
+                lo, f_lo = x, fx
+            else:
+                hi, f_hi = x, fx
+            ratio = (fx - f0) / (fr - f0)
+            dist = (x - x0) / (xr - x0)
+            if not (0.0 < ratio < 1.0 and 0.0 < dist < 1.0) or hi - lo <= 1e-3 * abs(x):
+                break
+            n = math.log(ratio) / math.log(dist)
+            if not 0.5 < n < 12.0:
+                break
+            xr, fr = x, fx
+    a, fa, b, fb = lo, f_lo, hi, f_hi
+    c, fc = a, fa
+    d = e = b - a
+    for _ in range(200):
+        if (fb > 0.0) == (fc > 0.0):
+            c, fc = a, fa
+            d = e = b - a
+        if abs(fc) < abs(fb):
+            a, b, c = b, c, b
+            fa, fb, fc = fb, fc, fb
+        res = 2.2e-16 * abs(b) + 1e-300  # float resolution at b
+        xm = 0.5 * (c - b)
+        if abs(xm) <= res or abs(fb) <= tol:
+            return b
+        if abs(e) >= res and abs(fa) > abs(fb):
+            sr = fb / fa
+            if a == c:
+                p = 2.0 * xm * sr
+                q = 1.0 - sr
+            else:
+                q = fa / fc
+                r = fb / fc
+                p = sr * (2.0 * xm * q * (q - r) - (b - a) * (r - 1.0))
+                q = (q - 1.0) * (r - 1.0) * (sr - 1.0)
+            if p > 0.0:
+                q = -q
+            p = abs(p)
+            if 2.0 * p < min(3.0 * xm * q - abs(res * q), abs(e * q)):
+                e, d = d, p / q
+            else:
+                d = e = _bisect(b, c)
         else:
-            bisect = False
-        x = 0.5 * (lo + hi) if bisect else lo + (hi - lo) * (-f_lo / (f_hi - f_lo))
-        if not lo < x < hi:
-            x = 0.5 * (lo + hi)
-        fx = f(x)
-        if abs(fx) <= tol:
-            return x
-        if fx < 0.0:
-            if side == -1:
-                f_hi *= 0.5
-            lo, f_lo, side = x, fx, -1
-        else:
-            if side == 1:
-                f_lo *= 0.5
-            hi, f_hi, side = x, fx, 1
-    return lo if -f_lo < f_hi else hi
+            d = e = _bisect(b, c)
+        a, fa = b, fb
+        b += d if abs(d) > res else math.copysign(res, xm)
+        fb = f(b)
+    return b
+
+
+def _bisect(b: float, c: float) -> float:
+    """The step from b to the middle of [b, c]: in log scale when the bracket spans decades
+    on one side of zero (a root at 2e-4 in [1e-9, 0.16], x(c1) flat near c1 = 0)."""
+    if b * c > 0.0:
+        small, big = (b, c) if abs(b) < abs(c) else (c, b)
+        if abs(big) > 1e3 * abs(small):
+            return math.copysign(math.sqrt(abs(small)) * math.sqrt(abs(big)), b) - b
+    return 0.5 * (c - b)
 
 
 def _all_roots(f: Callable[[float], float], fr: _Frame, tol: float) -> list[float]:
@@ -395,7 +676,7 @@ def _fastest(start: State, x1: float, lim: Limits) -> Trajectory | None:
         tol = max(1e-15, min(1e-9, 1e-3 * tol_x / scale))
 
         def resid(p: float) -> float:
-            return (fr.free(p)[1] - fr.dist) / scale
+            return (fr.free_x(p) - fr.dist) / scale
 
         inside = abs(v0) <= lim.vmax and abs(a0) <= lim.amax and abs(j0) <= lim.jmax
         if fr.j < 0.0 and inside:
@@ -420,17 +701,25 @@ def _fastest(start: State, x1: float, lim: Limits) -> Trajectory | None:
                 touch = _solve_touch(fr, scale, tol)
                 if touch is not None:
                     cands.append(fr.pre + touch)
-    trajs = [_build(start, pieces, sign, x1) for pieces in cands]
-    trajs.sort(key=lambda t: t.duration)
+    # fastest first, by the pieces' durations; built and verified only until one passes:
     # within the limits if any candidate is, else within the promised (wider) bounds
-    for traj in trajs:
+    cands.sort(key=_duration)
+    built: list[Trajectory] = []
+    for pieces in cands:
+        traj = _build(start, pieces, sign, x1)
         if _verify(traj, x1, tol_x, lim, (lim.vmax, lim.amax, lim.jmax)):
             return traj
+        built.append(traj)
+    built.sort(key=lambda t: t.duration)
     wider = _promised(start, lim)
-    for traj in trajs:
+    for traj in built:
         if _verify(traj, x1, tol_x, lim, wider):
             return traj
     return None
+
+
+def _duration(pieces: Plan) -> float:
+    return sum(dt for _s, dt, _k in pieces if dt > 0.0)
 
 
 def _solve_touch(fr: _Frame, scale: float, tol: float) -> Plan | None:
