@@ -201,6 +201,16 @@ TOUCHING_MOVE = plan(0.0, 0.005, TOUCHING)
         Limits(vmax=12.649110640673518, amax=2.0, jmax=3.0, smax=100.0),
     )
 )
+# found by hypothesis (with the example database on): the cruise family's velocity move
+# to vmax overshot it by 4e-4 relative from this state of a planned move; the stop, then
+# the move, is within the limits and is taken before any plan within the wider bounds
+@example(
+    (
+        (0.007271493223725832, 0.018876056366324938, 0.030377791585529224, 0.0037564443203398287),
+        0.21113523306207357,
+        Limits(vmax=0.04, amax=0.07848379516969071, jmax=0.03, smax=0.1),
+    )
+)
 def test_from_a_state_of_a_planned_move_within_all_limits(
     case: tuple[State, float, Limits],
 ) -> None:

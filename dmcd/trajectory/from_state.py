@@ -710,6 +710,12 @@ def _fastest(start: State, x1: float, lim: Limits) -> Trajectory | None:
         if _verify(traj, x1, tol_x, lim, (lim.vmax, lim.amax, lim.jmax)):
             return traj
         built.append(traj)
+    # none within the limits: stop-then-go, if it is (from a state of a planned move a
+    # family's velocity move to vmax can overshoot it by a few 1e-4, where the stop,
+    # braking through a = 0, does not), before any plan within the wider bounds
+    fallback = _stop_then_go(start, x1, lim)
+    if _verify(fallback, x1, tol_x, lim, (lim.vmax, lim.amax, lim.jmax)):
+        return fallback
     built.sort(key=lambda t: t.duration)
     wider = _promised(start, lim)
     for traj in built:
