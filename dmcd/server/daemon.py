@@ -158,7 +158,7 @@ class Daemon:
         self.jog: JogReference | None = None  # the running jog (motion "jog")
         self.jog_stop_s = math.inf  # when the running jog's own planned stop begins
         self.planner: PlannerProcess | None = None  # plans from a moving state (dmcd run)
-        self.jobs: list[Job] = []  # waiting for the planner; the first one is out
+        self.jobs: list[Job] = []  # waiting for the planner: at most one (the latest wins)
         self.next_job_id = 0
         self.asker: tuple[Client, Request] | None = None  # the planning request being run
         self.plans_offloaded = 0
@@ -781,15 +781,22 @@ class Daemon:
             t0 = self.t_s + self.period
             state = self._state_now(t0, method)
             return finish(self._planned(outcome_of(spec(), state)), t0, state)
+        # the latest command wins: a plan still waiting is refused now, not queued behind
+        # (queued, it would be sent after a stop that came later, and applied over it)
+        superseded = RpcError(protocol.BUSY, f"a later {method} came before this one took "
+                              "effect, so it was not applied")  # fmt: skip
+        for other in self.jobs:
+            if not other.request.is_notification and other.client in self.server.clients:
+                other.client.send(protocol.error_response(other.request.id, superseded))
+        self.jobs.clear()
         job = Job(asker[0], asker[1], spec, finish, method)
         self.jobs.append(job)
         self.plans_offloaded += 1
-        if len(self.jobs) == 1:
-            try:
-                self._issue(job)
-            except Exception:
-                self.jobs.remove(job)
-                raise
+        try:
+            self._issue(job)
+        except Exception:
+            self.jobs.remove(job)
+            raise
         return DEFERRED
 
     def _issue(self, job: Job) -> None:
