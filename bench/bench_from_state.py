@@ -27,7 +27,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout too
 
-from bench.bench_trajectory import (
+from bench_trajectory import (
     INSTALL_HINT,
     Row,
     combine,
@@ -37,6 +37,7 @@ from bench.bench_trajectory import (
     time_each,
     timer_overhead,
 )
+
 from dmcd.trajectory import Limits, State, plan, plan_from_state
 
 KINDS = ("reverse", "extend", "shorten", "far")

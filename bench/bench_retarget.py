@@ -36,9 +36,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout too
-
-from bench.bench_soak import Rpc
+from bench_soak import Rpc  # bench/ is the script's own directory
 
 
 class Subscriber:

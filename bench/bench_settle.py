@@ -32,7 +32,8 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from tests.test_stall import PERIOD_S, Stalling
+from tests.test_sim_drive import PERIOD_S
+from tests.test_stall import Stalling
 
 TOLERANCE_M = 3e-6
 TARGETS_M = (0.1, 0.02)

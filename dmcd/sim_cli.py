@@ -120,6 +120,7 @@ def run_sim_drives(args: argparse.Namespace) -> int:
     heartbeat_lost_seen = False
     torque_zero_seen = False
     try:
+
         def take(msg: can.Message) -> bool:
             """Process one of the master's frames at its kernel stamp; True: SYNC/heartbeat."""
             nonlocal last_frame_wall, last_heartbeat_wall
