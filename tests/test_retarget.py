@@ -415,7 +415,9 @@ def test_a_plan_from_the_planner_process_switches_at_its_predicted_cycle(
         # the latest command wins: a stop sent after a retarget, before its switch
         log.until_settled(20_000)
         h.call("move", position=0.0)
-        log.cycles(2000)  # at speed: the stop is shorter than the rest of the move
+        # early in the move, where a stop is clearly shorter than the rest of it (at 2 s
+        # the two were within a cycle: the stop then leaves the move running, by design)
+        log.cycles(800)
         # straight to dispatch, as the server would call it: no wait for the socket's turn
         ours, theirs = socket.socketpair()
         ours.setblocking(False)
@@ -424,7 +426,7 @@ def test_a_plan_from_the_planner_process_switches_at_its_predicted_cycle(
         request = Request(9, "move", {"position": 0.05}, False)
         assert h.daemon.dispatch(asker, request) is DEFERRED and h.daemon.jobs
         stop = h.call("stop")
-        assert not stop["stopped"]
+        assert not stop["stopped"] and stop["position"] > 0.0, stop  # a stop took over
         theirs.setblocking(False)
         answers = []
         for _ in range(20_000):  # the answer is flushed to the socket after its cycle
@@ -434,6 +436,7 @@ def test_a_plan_from_the_planner_process_switches_at_its_predicted_cycle(
                 break
         theirs.close()
         (superseded,) = answers
+        assert "error" in superseded, (superseded, stop)
         assert superseded["error"]["code"] == protocol.BUSY
         assert "not applied" in superseded["error"]["message"]
         assert h.status()["motion"] == "stop" and h.status()["target"] == stop["position"]
