@@ -854,17 +854,9 @@ class Daemon:
         finally:
             self.plan_last_ns = spent = time.monotonic_ns() - started
             self.plan_worst_ns = max(self.plan_worst_ns, spent)
-        self.jobs.pop(0)
+        self.jobs.pop(0)  # the only one: a newer plan refuses a waiting one (_plan)
         if not job.request.is_notification and job.client in self.server.clients:
             job.client.send(line)
-        if self.jobs:
-            try:
-                self._issue(self.jobs[0])
-            except RpcError as exc:  # e.g. a quick stop began: every waiting plan refused
-                for other in self.jobs:
-                    if not other.request.is_notification and other.client in self.server.clients:
-                        other.client.send(protocol.error_response(other.request.id, exc))
-                self.jobs.clear()
 
     def _planned(self, outcome: Outcome) -> Planned:
         """The plan, or the RpcError that refuses it (-32001 naming the excursion)."""

@@ -36,7 +36,7 @@ import math
 from collections.abc import Callable
 
 from dmcd.errors import PlanningError
-from dmcd.trajectory.limits import Limits, check_finite
+from dmcd.trajectory.limits import Limits, check_finite, check_state
 from dmcd.trajectory.planner import END_TOLERANCE, plan
 from dmcd.trajectory.seed_profile import accel_pieces, seed_times
 from dmcd.trajectory.segments import Segment, State, Trajectory, advance
@@ -53,7 +53,6 @@ from dmcd.trajectory.stop import (
 )
 
 PROFILE = "optimal"
-_COMPONENTS = ("x", "v", "a", "j")
 _BOUND_SLACK = 1e-9  # relative slack of the bound check (rounding of the integration)
 
 
@@ -86,16 +85,7 @@ def plan_from_state(state: State, x1: float, limits: Limits) -> Trajectory:
     Raises PlanningError naming the field for bad input, and when the numbers leave the
     range where a float plan is exact.
     """
-    if not isinstance(limits, Limits):
-        raise PlanningError(f"limits must be a Limits, got {type(limits).__name__}")
-    try:
-        if len(state) != 4:
-            raise TypeError
-    except TypeError:
-        raise PlanningError(f"state must be (x, v, a, j), got {state!r}") from None
-    x0, v0, a0, j0 = (
-        check_finite(f"state.{n}", c) for n, c in zip(_COMPONENTS, state, strict=True)
-    )
+    x0, v0, a0, j0 = check_state(state, limits)
     x1 = check_finite("x1", x1)
     start: State = (x0, v0, a0, j0)
     if v0 == 0.0 and a0 == 0.0 and j0 == 0.0:

@@ -20,6 +20,23 @@ def check_finite(name: str, value: float) -> float:
     return value
 
 
+def check_state(state: object, limits: object) -> tuple[float, float, float, float]:
+    """``state`` as (x, v, a, j) floats, after ``limits`` is checked to be a Limits; or a
+    PlanningError naming the component (``state.x`` ...) or the argument."""
+    if not isinstance(limits, Limits):
+        raise PlanningError(f"limits must be a Limits, got {type(limits).__name__}")
+    try:
+        if len(state) != 4:  # type: ignore[arg-type]
+            raise TypeError
+    except TypeError:
+        raise PlanningError(f"state must be (x, v, a, j), got {state!r}") from None
+    x, v, a, j = (
+        check_finite(f"state.{n}", c)
+        for n, c in zip(("x", "v", "a", "j"), state, strict=True)  # type: ignore[call-overload]
+    )
+    return x, v, a, j
+
+
 @dataclass(frozen=True, slots=True)
 class Limits:
     """Bounds |v| <= vmax (m/s), |a| <= amax (m/s^2), |j| <= jmax (m/s^3), |s| <= smax (m/s^4)."""

@@ -25,7 +25,7 @@ import math
 from collections.abc import Callable, Sequence
 
 from dmcd.errors import PlanningError
-from dmcd.trajectory.limits import Limits, check_finite
+from dmcd.trajectory.limits import Limits, check_state
 from dmcd.trajectory.seed_profile import seed_times
 from dmcd.trajectory.segments import Segment, State, Trajectory, advance
 
@@ -33,7 +33,6 @@ PROFILE = "stop"
 END_TOLERANCE = 1e-9
 """Relative accuracy of the rest reached: v, a, j to their bound or the state's own scale."""
 
-_COMPONENTS = ("x", "v", "a", "j")
 _NOISE = 1e-13  # a stage-1 end velocity this small (relative) is rounding, not motion
 _ROOT_TOL = 1e-15  # relative velocity residual at which the plateau root is accepted
 
@@ -73,16 +72,7 @@ def plan_stop(state: State, limits: Limits) -> Trajectory:
     Raises PlanningError naming the component for a non-finite state, and when the numbers
     leave the range where a float plan is exact. Cost: tens of µs (tests/test_stop.py).
     """
-    if not isinstance(limits, Limits):
-        raise PlanningError(f"limits must be a Limits, got {type(limits).__name__}")
-    try:
-        if len(state) != 4:
-            raise TypeError
-    except TypeError:
-        raise PlanningError(f"state must be (x, v, a, j), got {state!r}") from None
-    x0, v0, a0, j0 = (
-        check_finite(f"state.{n}", c) for n, c in zip(_COMPONENTS, state, strict=True)
-    )
+    x0, v0, a0, j0 = check_state(state, limits)
     start: State = (x0, v0, a0, j0)
     if v0 == 0.0 and a0 == 0.0 and j0 == 0.0:
         return Trajectory(PROFILE, (), start, start)
