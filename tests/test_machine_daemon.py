@@ -51,7 +51,9 @@ def test_a_synchronised_move_arrives_in_one_cycle_and_settles_every_axis_within_
         assert move["optimal"]["z"] == move["duration"]  # z is the slowest (vmax 0.02)
         rpc.sock.settimeout(40.0)
         settled = rpc.call("wait", until="settled", timeout=30)
-        assert "result" in settled, settled
+        # on a timeout, say why: each axis's motion, estimate, fault, and the daemon's log
+        assert "result" in settled, (settled, rpc.call("status")["result"]["axes"],
+                                     stderr_of(path)[-4000:])  # fmt: skip
         mixed, arrived_at = [], None
         watcher.sock.settimeout(5.0)
         while True:
