@@ -25,8 +25,8 @@ from dmcd.schema import Config
 def main() -> int:
     master_if, slaves_if = sys.argv[1], sys.argv[2]
     sim = subprocess.Popen([sys.executable, "-m", "dmcd.cli", "sim-drives", "--bus", "ethercat",
-                            "--channel", slaves_if], stdout=subprocess.PIPE, text=True,
-                           env=dict(os.environ))  # fmt: skip
+                            "--channel", slaves_if, "--fifo-priority", "70"],
+                           stdout=subprocess.PIPE, text=True, env=dict(os.environ))  # fmt: skip
     out: dict[str, object] = {}
     try:
         assert sim.stdout is not None

@@ -90,8 +90,10 @@ def rig(v: VethNs, tmp_path: Path, *sets: str) -> Iterator[Rig]:
     """The slaves on ``slaves_if``, then ``dmcd run`` on ``master_if`` with ``--set`` SETS;
     both killed at the end if still running."""
     out, err, sock = tmp_path / "slaves.out", tmp_path / "stderr", tmp_path / "dmcd.sock"
+    # the slaves stand in for drives, whose timing no other load on the PC disturbs: at
+    # SCHED_FIFO below the master's (80), as test_cross_process runs its CAN drives
     sim_argv = [sys.executable, "-m", "dmcd.cli", "sim-drives", "--bus", "ethercat",
-                "--channel", v.slaves_if]  # fmt: skip
+                "--channel", v.slaves_if, "--fifo-priority", "70"]  # fmt: skip
     with out.open("wb") as f, (tmp_path / "slaves.err").open("wb") as e:
         sim = subprocess.Popen(v.ns.command(sim_argv), stdout=f, stderr=e, env=_env(), cwd=ROOT)
     procs = [sim]

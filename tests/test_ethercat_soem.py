@@ -39,7 +39,7 @@ def _env() -> dict[str, str]:
 def slaves(veth: VethNs) -> Iterator[tuple[VethNs, subprocess.Popen[str]]]:
     """The simulated chain, running until the test ends (then SIGTERM, its output kept)."""
     argv = veth.ns.command([sys.executable, "-m", "dmcd.cli", "sim-drives", "--bus", "ethercat",
-                            "--channel", veth.slaves_if])  # fmt: skip
+                            "--channel", veth.slaves_if, "--fifo-priority", "70"])  # fmt: skip
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=_env(), cwd=ROOT)  # fmt: skip
     try:
