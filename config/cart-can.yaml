@@ -39,7 +39,7 @@ drives:
   # is 1.9 mm from rest (2.3 mm from 0.04 m/s); 500 ms would be 4.8 m. A master stall
   # over 8 ms (timeout - heartbeat period) stops the drives. The heartbeat every 2 ms
   # costs 27.5 us of bus time per 1 ms cycle (456 of 1000 us in all).
-  # Figures: python -m dmcd.drives.safety config/cart.yaml
+  # Figures: python -m dmcd.drives.safety config/cart-can.yaml
   master_heartbeat_ms: 2
   heartbeat_timeout_ms: 10
   drive_heartbeat_ms: 100

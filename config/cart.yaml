@@ -1,30 +1,34 @@
-# dmcd configuration for the real cart: two EPOS3 drives on socketcan can0 at 1 Mbit/s.
-# Bring the interface up first (the system does, not dmcd):
-#   ip link set can0 up type can bitrate 1000000
+# dmcd configuration for the seed's cart: two maxon EPOS3 70/10 EtherCAT drives in one
+# EtherCAT chain on a network interface of its own, through dmcd's EtherCAT master (SOEM,
+# pip install 'dmcd[ethercat]'; root or CAP_NET_RAW). Commissioning, the motor data and
+# what dmcd checks at set-up: docs/commissioning.md. A cart with CAN drives:
+# config/cart-can.yaml.
 # Every key not given here takes the built-in default (config/sim.yaml spells them out).
 # The motor data and mechanics below are the reference cart of docs/model.md §6: set yours.
 
 drives:
-  bus: socketcan
-  channel: can0
-  bitrate: 1000000             # the interface's, as brought up above (bus time is checked at it)
-  node_ids: [1, 2]
-  master_node_id: 127
-  mode: cst                    # CiA 402 cyclic synchronous torque; maxon current mode: current
-  # what differs between drives (dmcd.drives.profiles, docs/commissioning.md). epos3-can is
-  # dmcd's EPOS3 model on CAN, today's set-up; the seed's EPOS3 70/10 are EtherCAT drives:
-  # this file becomes bus ethercat + profile epos3-ethercat with dmcd's EtherCAT master.
-  # A real CAN drive: config/cart-can.yaml
-  profile: epos3-can
-  polarity: [normal, normal]   # 0x607E per motor; reversed for a mirror-mounted motor
+  bus: ethercat
+  # the NIC the chain hangs on (`ip -br link`), dedicated to it: SET YOURS. EtherCAT frames
+  # are broadcasts that any other device on that port would see
+  channel: enp2s0
+  node_ids: [1, 2]             # chain positions: 1 next to the master (motor a), then 2
+  mode: cst                    # CiA 402 cyclic synchronous torque (0x6071, ‰ of 0x2076)
+  # the drive (dmcd.drives.profiles): epos3-ethercat checks each slave's identity (SII and
+  # 0x1018: vendor 0xFB, product 0x64400000) and reads its rated torque 0x2076 (µN·m,
+  # read-only, nominal current x torque constant of the motor data set in EPOS Studio),
+  # which must be rated_torque_nm below within 1 %
+  profile: epos3-ethercat
+  # the real EPOS3 has no 0x607E: a motor mounted the other way round is set in EPOS Studio
+  # (its direction setting); dmcd refuses reversed here
+  polarity: [normal, normal]
   #
   # YOUR MOTORS' DATA -- fill these in from the motor's and the drive's data sheets. The
   # values below are the simulated reference cart's (docs/model.md §6), placeholders, not facts about
   # your hardware. dmcd checks torque_max_nm <= current_limit_a x torque_constant_nm_per_a.
-  rated_torque_nm: 0.25        # motor data sheet: nominal (max. continuous) torque -> 0x6076
-  torque_constant_nm_per_a: 0.025   # motor data sheet: torque constant (current mode: mA -> N.m)
-  current_limit_a: 20.0        # drive output current limit, <= the motor's and drive's peak
-  torque_max_nm: 0.5           # the most torque dmcd may ask per motor (N.m) -> 0x6072
+  rated_torque_nm: 0.25        # = the drive's 0x2076 (nominal current x torque constant)
+  torque_constant_nm_per_a: 0.025   # motor data sheet: torque constant
+  current_limit_a: 20.0        # -> 0x6410:2 output current limit: the drive's own torque limit
+  torque_max_nm: 0.5           # the most torque dmcd may ask per motor (N.m): dmcd's clamp
   #
   # the mechanics: measure yours
   gear_ratio: 5.0              # motor turns per pinion turn
@@ -32,17 +36,17 @@ drives:
   encoder_counts_per_turn: 8192     # quadrature counts (4 x 2048 pulses)
   #
   # protection when the master dies or its cycle hangs: the drives keep the last torque
-  # until their heartbeat consumer (heartbeat_timeout_ms after the last master heartbeat)
-  # quick-stops them. At 2 x 0.5 N.m the reference cart accelerates at 38.5 m/s^2: 10 ms
-  # is 1.9 mm from rest (2.3 mm from 0.04 m/s); 500 ms would be 4.8 m. A master stall
-  # over 8 ms (timeout - heartbeat period) stops the drives. The heartbeat every 2 ms
-  # costs 27.5 us of bus time per 1 ms cycle (456 of 1000 us in all).
+  # until their sync-manager watchdog (heartbeat_timeout_ms after the last process-data
+  # frame; ESC 0x0420, written and read back at set-up) takes them to SAFE-OP with AL
+  # status code 0x001B and the torque off. At 2 x 0.5 N.m the reference cart accelerates
+  # at 38.5 m/s^2: 10 ms is 1.9 mm from rest (2.3 mm from 0.04 m/s); 500 ms would be
+  # 4.8 m. A master stall over 9 ms (watchdog - one period) stops the drives.
   # Figures: python -m dmcd.drives.safety config/cart.yaml
-  master_heartbeat_ms: 2
-  heartbeat_timeout_ms: 10
-  drive_heartbeat_ms: 100
-  abort_connection: quick_stop
-  rx_timeout_s: 0.0004         # how long a cycle waits for both TPDOs
+  heartbeat_timeout_ms: 10     # on EtherCAT: the SM watchdog time
+  abort_connection: quick_stop # 0x6007, where the drive has it (written, else skipped)
+  rx_timeout_s: 0.0004         # how long a cycle waits for its process-data frame back
+  # bitrate, master_node_id, master_heartbeat_ms and drive_heartbeat_ms are CAN's (the
+  # heartbeats): unused on EtherCAT, whose one frame a cycle is the master's sign of life
 
 # moves: the seed's Figure 3 limits (SI); a move may ask for less
 move:

@@ -284,7 +284,9 @@ def _plain(value: Any) -> Any:
         return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value) if f.init}
     if isinstance(value, (tuple, list)):
         return [_plain(item) for item in value]
-    if value is None or isinstance(value, (bool, int, float, str)):
+    if isinstance(value, str):
+        return str(value)  # a str subclass (schema.ByBus) as the plain str a dump can write
+    if value is None or isinstance(value, (bool, int, float)):
         return value
     raise TypeError(f"to_mapping cannot represent {type(value).__name__} value {value!r}")
 

@@ -14,6 +14,8 @@ from typing import Literal
 from dmcd.control.loop import ControllerConfig, Mechanics
 from dmcd.control.observer import Observer, ObserverConfig
 from dmcd.control.split import SplitConfig
+from dmcd.drives.profiles import DEFAULT_PROFILE, default_profile, profile
+from dmcd.drives.profiles import PROFILES as DRIVE_PROFILES
 from dmcd.drives.units import Units
 from dmcd.errors import ConfigError
 from dmcd.plant import CartParams
@@ -21,6 +23,19 @@ from dmcd.trajectory import PROFILES, Limits
 
 CAN_BITRATES_BIT_S = (10_000, 20_000, 50_000, 125_000, 250_000, 500_000, 800_000, 1_000_000)
 """The bit rates CiA 301 defines for CANopen (the 800 kbit/s rate is optional for a device)."""
+
+
+class ByBus(str):
+    """A ``drives.profile`` that no file and no ``--set`` gave: the bus's default
+    (``dmcd.drives.profiles.default_profile``). It reads as the profile's name; being
+    its own type, it survives ``dataclasses.replace`` (``--set drives.bus=ethercat``),
+    so that the new bus picks its own default, where a name given stays as given."""
+
+    __slots__ = ()
+
+
+_A_TRANSPORT = {"can": "a CAN", "ethercat": "an EtherCAT"}
+_TRANSPORT = {"can": "CAN", "ethercat": "EtherCAT"}
 
 
 def _positive(name: str, value: float, unit: str) -> None:
@@ -58,8 +73,10 @@ class DrivesConfig:
     ``dmcd sim-drives``, on the IPv4 multicast group ``channel``; only inside a private
     network namespace: ``dmcd.runtime.multicast``), ``ethercat`` (EPOS3 70/10 EtherCAT slaves
     on the network interface ``channel``, through SOEM: ``dmcd.drives.ethercat_backend``;
-    ``node_ids`` are then chain positions, 1 next to the master; ``mode`` cst only; the
-    slaves' SM watchdog is ``heartbeat_timeout_ms``). ``mode``: CiA 402 cyclic synchronous torque
+    ``node_ids`` are then chain positions, 1 next to the master; ``profile`` an EtherCAT
+    one, by default ``epos3-ethercat``, whose one mode is cst; the slaves' SM watchdog is
+    ``heartbeat_timeout_ms``; ``bitrate``, ``master_node_id``, ``master_heartbeat_ms`` and
+    ``drive_heartbeat_ms`` are CAN's and unused). ``mode``: CiA 402 cyclic synchronous torque
     (``cst``, 0x6071 in ‰ of the rated torque) or maxon's current mode (``current``,
     0x2030 in mA through ``torque_constant_nm_per_a``).
 
@@ -110,11 +127,14 @@ class DrivesConfig:
     linear_scale_resolution_m: float = 0.0
     # what differs between drives (dmcd.drives.profiles): transport, identity (0x1018),
     # modes, the torque/current object and units, the rated-torque and motor-data objects.
-    # epos3-can: dmcd's EPOS3 model on CAN, the simulated drives (and every file without it)
-    profile: str = "epos3-can"
+    # Not given: it follows the bus: epos3-ethercat on ethercat, else epos3-can (dmcd's
+    # EPOS3 model on CAN, the simulated drives: what every file without it has run)
+    profile: str = field(default_factory=lambda: ByBus(DEFAULT_PROFILE))
     product_code: int = 0  # pins 0x1018:2 exactly (0: the profile's check)
 
     def __post_init__(self) -> None:
+        if isinstance(self.profile, ByBus):  # none given: the bus's default (again)
+            object.__setattr__(self, "profile", ByBus(default_profile(self.bus)))
         _positive("gear_ratio", self.gear_ratio, "")
         _positive("pinion_radius_m", self.pinion_radius_m, "m")
         _positive("torque_max_nm", self.torque_max_nm, "N·m")
@@ -167,7 +187,8 @@ class DrivesConfig:
             value = getattr(self, name)
             if not 1 <= value <= 0xFFFF:
                 raise ConfigError(f"{name} must be in 1..65535 ms, got {value!r}")
-        if self.heartbeat_timeout_ms <= self.master_heartbeat_ms:
+        heartbeats = self.bus not in ("ethercat", "direct")  # CAN's: none on EtherCAT
+        if heartbeats and self.heartbeat_timeout_ms <= self.master_heartbeat_ms:
             raise ConfigError(
                 f"heartbeat_timeout_ms ({self.heartbeat_timeout_ms}) must exceed "
                 f"master_heartbeat_ms ({self.master_heartbeat_ms}), or the drives time out"
@@ -189,11 +210,6 @@ class DrivesConfig:
             raise ConfigError(
                 f"torque_delay_cycles must be 0 or 1, got {self.torque_delay_cycles!r}"
             )
-        if self.bus == "ethercat" and self.mode != "cst":
-            raise ConfigError(
-                f"mode must be cst for drives.bus ethercat (the EPOS3 EtherCAT has no maxon "
-                f"current mode; 0x2030 is not PDO-mappable), got {self.mode!r}"
-            )
         if self.bus != "direct" and self.torque_delay_cycles != 1:
             raise ConfigError(
                 "torque_delay_cycles must be 1 on a CAN bus (a synchronous RPDO acts at the "
@@ -203,8 +219,6 @@ class DrivesConfig:
     def _check_profile(self) -> None:
         """``profile`` exists, has ``mode``, fits ``bus`` (its transport; a simulated bus
         only for a simulated drive) and ``polarity``; ``product_code`` is a u32."""
-        from dmcd.drives.profiles import profile
-
         prof = profile(self.profile)
         prof.mode(self.mode)
         code = self.product_code
@@ -215,10 +229,12 @@ class DrivesConfig:
             )
         if self.bus == "direct":
             return  # the plant in memory: no drive to set up
-        if prof.transport != "can":
+        transport = "ethercat" if self.bus == "ethercat" else "can"
+        if prof.transport != transport:
+            fits = ", ".join(p.name for p in DRIVE_PROFILES.values() if p.transport == transport)
             raise ConfigError(
-                f"drives.profile {prof.name} is an EtherCAT drive; drives.bus "
-                f"{self.bus} is CAN (a CAN profile: epos3-can, epos4-can, epos2-can)"
+                f"drives.profile {prof.name} is {_A_TRANSPORT[prof.transport]} drive; "
+                f"drives.bus {self.bus} is {_TRANSPORT[transport]} (a profile for it: {fits})"
             )
         if self.bus in ("virtual", "udp_multicast") and not prof.simulated:
             raise ConfigError(

@@ -13,6 +13,7 @@ import os
 import struct
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -23,27 +24,36 @@ from dmcd.drives.epos3 import DriveSetupError
 from dmcd.drives.ethercat_backend import (
     AL_STATUS_CODES,
     OP,
-    PRODUCT_EPOS3_ETHERCAT,
     SAFE_OP,
     STATE_ERROR,
-    VENDOR_MAXON,
     EcatSetup,
     EthercatBus,
     EthercatDrives,
     al_status_text,
-    check_identity,
+    check_chain,
     configure_slave,
     state_text,
     watchdog_ticks,
 )
+from dmcd.drives.profiles import VENDOR_MAXON
 from dmcd.drives.units import Units
 from tests.ethercat_netns import VethNs, veth  # noqa: F401 - the fixture
 
 ROOT = Path(__file__).resolve().parents[1]
+PRODUCT_EPOS3_ETHERCAT = 0x64400000  # [XDC], as epos3-ethercat's identity has it
+
+
+class FakeSdoError(Exception):
+    """pysoem.SdoError as the backend reads it: the abort code."""
+
+    def __init__(self, abort_code: int) -> None:
+        super().__init__(f"SDO abort 0x{abort_code:08X}")
+        self.abort_code = abort_code
 
 
 class FakeSlave:
-    """A slave's CoE dictionary as a dict; every sdo_write recorded in order."""
+    """A slave's CoE dictionary as a dict (an EPOS3 70/10 EtherCAT's objects, [XDC]: no
+    0x6072, 0x6076, 0x607E); every sdo_write recorded in order."""
 
     def __init__(self, man: int = VENDOR_MAXON, product: int = PRODUCT_EPOS3_ETHERCAT) -> None:
         self.man, self.id, self.name = man, product, "EPOS3"
@@ -52,8 +62,14 @@ class FakeSlave:
         self.inputs = struct.pack("<Hih", 0x0250, 0, 0)
         self.od: dict[tuple[int, int], bytes] = {
             (0x1018, 1): struct.pack("<I", man), (0x1018, 2): struct.pack("<I", product),
+            (0x1000, 0): struct.pack("<I", 0x00020192),
+            (0x2076, 0): struct.pack("<I", 250_000),  # rated torque µN·m: 0.25 N·m
+            (0x6410, 2): struct.pack("<H", 10_000),
         }  # fmt: skip
+        self.absent = {0x6072, 0x6076, 0x607E}
+        self.read_only = {(0x2076, 0), (0x1018, 1), (0x1018, 2), (0x1000, 0)}
         self.writes: list[tuple[int, int, bytes]] = []
+        self.reads: list[tuple[int, int]] = []
         self.ignore: set[tuple[int, int]] = set()  # acknowledged, not applied
 
     @property
@@ -61,12 +77,19 @@ class FakeSlave:
         return self.inputs
 
     def sdo_read(self, index: int, subindex: int, size: int = 0) -> bytes:
+        self.reads.append((index, subindex))
+        if index in self.absent:
+            raise FakeSdoError(0x06020000)
         if (index, subindex) == (0x6061, 0):
             return self.od.get((0x6060, 0), b"\x00")
         return self.od[(index, subindex)]
 
     def sdo_write(self, index: int, subindex: int, data: bytes) -> None:
         self.writes.append((index, subindex, data))
+        if index in self.absent:
+            raise FakeSdoError(0x06020000)
+        if (index, subindex) in self.read_only:
+            raise FakeSdoError(0x06010002)
         if (index, subindex) not in self.ignore:
             self.od[(index, subindex)] = data
 
@@ -78,7 +101,8 @@ class FakeSlave:
 
 
 SETUP = EcatSetup(position=1, abort_connection="quick_stop", rated_torque_mnm=250,
-                  max_torque_permille=2000, period_us=1000)  # fmt: skip
+                  max_torque_permille=2000, period_us=1000, rated_torque_nm=0.25,
+                  current_limit_ma=20_000)  # fmt: skip
 
 
 def test_setup_maps_the_pdos_with_the_standard_sequence_and_cst() -> None:
@@ -97,31 +121,90 @@ def test_setup_maps_the_pdos_with_the_standard_sequence_and_cst() -> None:
     od = slave.od
     assert struct.unpack("<I", od[(0x1600, 2)])[0] == 0x60710010  # target torque
     assert struct.unpack("<I", od[(0x1A00, 2)])[0] == 0x60640020  # position actual
+    assert struct.unpack("<I", od[(0x1A00, 3)])[0] == 0x60770010  # torque actual
     assert od[(0x1C12, 0)] == b"\x01" and struct.unpack("<H", od[(0x1C12, 1)])[0] == 0x1600
     assert od[(0x6060, 0)] == struct.pack("<b", 10)
     assert (od[(0x60C2, 1)], od[(0x60C2, 2)]) == (b"\x01", struct.pack("<b", -3))
-    assert struct.unpack("<I", od[(0x6076, 0)])[0] == 250
     # the power stage goes off before anything else is written
     assert slave.writes[0] == (0x6040, 0, b"\x00\x00")
 
 
+def test_setup_follows_the_epos3_ethercat_profile() -> None:
+    """The profile's objects, not CiA 402's generic ones: the identity read from 0x1018
+    and 0x1000 first, the rated torque 0x2076 read (never written), no 0x6072, 0x6076 or
+    0x607E touched, the output current limit 0x6410:2 written as the drive's own limit."""
+    slave = FakeSlave()
+    configure_slave(slave, SETUP)
+    assert slave.reads[:3] == [(0x1018, 1), (0x1018, 2), (0x1000, 0)]
+    assert (0x2076, 0) in slave.reads
+    written = {(i, s) for i, s, _ in slave.writes}
+    assert not {i for i, _ in written} & {0x6072, 0x6076, 0x607E, 0x2076}
+    assert struct.unpack("<H", slave.od[(0x6410, 2)])[0] == 20_000
+    assert (0x6007, 0) in written  # abort connection, where the slave has it
+
+
 def test_a_write_the_slave_does_not_keep_is_refused_at_read_back() -> None:
     slave = FakeSlave()
-    slave.od[(0x6072, 0)] = struct.pack("<H", 1000)
-    slave.ignore.add((0x6072, 0))
-    with pytest.raises(DriveSetupError, match="slave 1: read-back: 0x6072:0: wrote 2000, read"):
+    slave.ignore.add((0x6410, 2))
+    with pytest.raises(DriveSetupError) as err:
         configure_slave(slave, SETUP)
+    assert str(err.value) == "EtherCAT slave 1: read-back: 0x6410:2: wrote 20000, read 10000"
+
+
+def test_a_wrong_rated_torque_is_refused_naming_both_values_and_the_object() -> None:
+    slave = FakeSlave()
+    slave.od[(0x2076, 0)] = struct.pack("<I", 200_000)  # the motor data say 0.2 N·m
+    with pytest.raises(DriveSetupError) as err:
+        configure_slave(slave, SETUP)
+    assert str(err.value).startswith(
+        "EtherCAT slave 1: rated torque 0x2076:0 reads 200000 µN·m = 0.2 N·m (drives.profile "
+        "epos3-ethercat), drives.rated_torque_nm is 0.25 N·m"
+    )
+    slave.od[(0x2076, 0)] = struct.pack("<I", 250)  # 0.25 N·m if it were mN·m
+    with pytest.raises(DriveSetupError, match="read as mN·m it would match"):
+        configure_slave(slave, SETUP)
+    slave.od[(0x2076, 0)] = struct.pack("<I", 252_400)  # within 1 %: accepted
+    configure_slave(slave, SETUP)
+
+
+def test_a_wrong_identity_in_the_dictionary_is_refused_naming_both() -> None:
+    slave = FakeSlave()
+    slave.od[(0x1018, 2)] = struct.pack("<I", 0x69500000)  # an EPOS4 Micro EtherCAT
+    with pytest.raises(DriveSetupError) as err:
+        configure_slave(slave, SETUP)
+    assert str(err.value) == (
+        "EtherCAT slave 1: identity check: vendor id 0x000000FB, product code 0x69500000 "
+        "found; expected vendor id 0x000000FB, product code 0x64400000 (drives.profile "
+        "epos3-ethercat: maxon EPOS3 70/10 EtherCAT (CoE), the seed's cart)"
+    )
+    assert not slave.writes  # refused before anything is written
+    pinned = replace(SETUP, product_code=0x64400001)  # drives.product_code pins it
+    with pytest.raises(DriveSetupError, match="expected vendor id 0x000000FB, product code "
+                       "0x64400001"):  # fmt: skip
+        configure_slave(FakeSlave(), pinned)
+
+
+def test_reversed_polarity_and_a_can_profile_are_refused() -> None:
+    with pytest.raises(DriveSetupError, match=r"polarity: drives.profile epos3-ethercat has "
+                       r"no 0x607E"):  # fmt: skip
+        configure_slave(FakeSlave(), replace(SETUP, polarity=0xC0))
+    with pytest.raises(DriveSetupError, match="epos3-can is a can drive, not an EtherCAT one"):
+        configure_slave(FakeSlave(), replace(SETUP, profile="epos3-can"))
 
 
 def test_identity_mismatch_is_refused_naming_both() -> None:
+    setups = {1: SETUP, 2: replace(SETUP, position=2)}
     with pytest.raises(DriveSetupError) as err:
-        check_identity([FakeSlave(), FakeSlave(0x2, 0x044C2C52)], 2)
-    text = str(err.value)
-    assert "slave 2" in text and "0x00000002" in text and "0x044C2C52" in text
-    assert "0x000000FB" in text and "0x64400000" in text
+        check_chain([FakeSlave(), FakeSlave(0x2, 0x044C2C52)], setups)
+    assert str(err.value) == (
+        "EtherCAT slave 2 ('EPOS3', SII): identity check: vendor id 0x00000002, product code "
+        "0x044C2C52 found; expected vendor id 0x000000FB, product code 0x64400000 "
+        "(drives.profile epos3-ethercat: maxon EPOS3 70/10 EtherCAT (CoE), the seed's cart)"
+    )
     with pytest.raises(DriveSetupError, match="1 slave"):
-        check_identity([FakeSlave()], 2)
-    check_identity([FakeSlave(), FakeSlave()], 2)  # the right chain passes
+        check_chain([FakeSlave()], setups)
+    check_chain([FakeSlave(), FakeSlave()], setups)  # the right chain passes
+    check_chain([FakeSlave(0x2, 0x044C2C52), FakeSlave()], {2: setups[2]})  # 1 is not ours
 
 
 def test_al_codes_and_states_in_words() -> None:

@@ -19,7 +19,7 @@ from typing import Literal
 import can
 import pytest
 
-from dmcd.config import load_yaml
+from dmcd.config import apply_overrides, load_yaml, load_yaml_text, to_mapping
 from dmcd.drives import startup
 from dmcd.drives.canopen_backend import CanopenDrives
 from dmcd.drives.epos3 import DriveSetupError, Epos3Setup
@@ -188,7 +188,7 @@ def test_product_code_pins_0x1018_2_exactly() -> None:
 def test_epos4_rated_torque_that_disagrees_is_refused_naming_the_unit() -> None:
     """The drive's own 0x6076 (µN·m) is 0.25 N·m; the configuration says 0.2 N·m."""
     sim = SimDriveConfig(profile="epos4-can", rated_torque_nm=0.2, torque_constant_nm_per_a=0.025)
-    wrong = (r"^node 1: rated torque 0x6076:0 reads 200000 = 0.2 N·m \(drives.profile "
+    wrong = (r"^node 1: rated torque 0x6076:0 reads 200000 µN·m = 0.2 N·m \(drives.profile "
              r"epos4-can\), drives.rated_torque_nm is 0.25 N·m")  # fmt: skip
     with pytest.raises(DriveSetupError, match=wrong), rig("epos4-can", sim):
         pass
@@ -230,8 +230,39 @@ def test_profiles_are_frozen_and_modes_carry_their_objects() -> None:
 
 def test_an_ethercat_profile_on_a_can_bus_is_refused() -> None:
     with pytest.raises(ConfigError, match=r"epos3-ethercat is an EtherCAT drive; drives.bus "
-                       r"socketcan is CAN"):  # fmt: skip
+                       r"socketcan is CAN \(a profile for it: epos3-can, epos4-can, "
+                       r"epos2-can\)"):  # fmt: skip
         DrivesConfig(bus="socketcan", profile="epos3-ethercat")
+
+
+@pytest.mark.parametrize("name", CAN_PROFILES)
+def test_a_can_profile_on_ethercat_is_refused_naming_both(name: str) -> None:
+    with pytest.raises(ConfigError, match=rf"^drives.profile {name} is a CAN drive; drives.bus "
+                       r"ethercat is EtherCAT \(a profile for it: epos3-ethercat\)$"):  # fmt: skip
+        DrivesConfig(bus="ethercat", channel="eth1", profile=name, mode=MODE_OF[name])
+
+
+def test_the_default_profile_follows_the_bus() -> None:
+    """No profile given: epos3-ethercat on ethercat, epos3-can on every other bus (what
+    every file without it ran before); a --set of the bus picks the new bus's default,
+    a profile given stays as given (and is refused where it does not fit)."""
+    assert DrivesConfig().profile == DEFAULT_PROFILE == "epos3-can"
+    for bus in ("virtual", "direct", "socketcan", "udp_multicast"):
+        channel = "239.74.163.2" if bus == "udp_multicast" else "can0"
+        assert DrivesConfig(bus=bus, channel=channel).profile == "epos3-can"  # type: ignore[arg-type]
+    assert DrivesConfig(bus="ethercat", channel="eth1").profile == "epos3-ethercat"
+    moved = apply_overrides(Config(), ["drives.bus=ethercat", "drives.channel=eth1"])
+    assert moved.drives.profile == "epos3-ethercat"
+    back = apply_overrides(moved, ["drives.bus=virtual"])
+    assert back.drives.profile == "epos3-can"
+    given = apply_overrides(Config(), ["drives.profile=epos4-can"])
+    with pytest.raises(ConfigError, match=r"drives.profile epos4-can is a CAN drive; drives.bus "
+                       r"ethercat is EtherCAT"):  # fmt: skip
+        apply_overrides(given, ["drives.bus=ethercat", "drives.channel=eth1"])
+    text = "drives: {bus: ethercat, channel: eth1}\n"
+    assert load_yaml_text(Config, text, source="t").drives.profile == "epos3-ethercat"
+    assert to_mapping(moved)["drives"]["profile"] == "epos3-ethercat"  # a plain str
+    assert type(to_mapping(moved)["drives"]["profile"]) is str
 
 
 def test_reversed_polarity_needs_0x607e_in_the_profile() -> None:
@@ -240,7 +271,11 @@ def test_reversed_polarity_needs_0x607e_in_the_profile() -> None:
 
 
 def test_cart_configs_name_their_profile() -> None:
+    """cart.yaml: the seed's cart, two EPOS3 70/10 on EtherCAT; cart-can.yaml: a CAN drive."""
     cart = load_yaml(Config, CONFIG_DIR / "cart.yaml").drives
     can_cart = load_yaml(Config, CONFIG_DIR / "cart-can.yaml").drives
-    assert (cart.profile, cart.bus) == ("epos3-can", "socketcan")
+    assert (cart.bus, cart.profile, cart.mode) == ("ethercat", "epos3-ethercat", "cst")
+    assert type(cart.profile) is str  # named in the file, not the bus's default
+    assert cart.polarity == ("normal", "normal")  # no 0x607E on the real EPOS3
     assert can_cart.bus == "socketcan" and profile(can_cart.profile).transport == "can"
+    assert can_cart.profile == "epos4-can"

@@ -30,9 +30,9 @@ In the cycle only the precompiled ``struct`` codecs below touch the frames.
 from __future__ import annotations
 
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import canopen
 
@@ -41,6 +41,7 @@ from dmcd.drives.profiles import (
     RATED_TORQUE_TOLERANCE,
     DriveProfile,
     Identity,
+    ModeSpec,
     profile,
 )
 from dmcd.errors import ConfigError, DmcdError
@@ -106,50 +107,104 @@ def interpolation_period(period_us: int) -> tuple[int, int]:
     raise ValueError(f"{period_us} µs is not value × 10^index s with value in 1..255")
 
 
-class _Sdo:
-    """SDO access that turns every failure into a DriveSetupError naming node and step.
+class ObjectAccess:
+    """SDO access to one drive's dictionary (CANopen SDO or CoE over EtherCAT), every
+    failure a ``DriveSetupError`` naming the drive (``who``, "node 1" or "EtherCAT slave
+    1") and the step. ``written`` keeps the last value written to each object (in the
+    order of the first write), for ``read_back``. A transport gives ``_upload`` /
+    ``_download``, the exceptions it raises (``failures``) and an abort's code."""
 
-    ``written`` keeps the last value written to each object (in the order of the first
-    write), for the read-back.
-    """
+    failures: tuple[type[BaseException], ...] = (Exception,)
 
-    def __init__(self, node: canopen.RemoteNode) -> None:
-        self.node = node
+    def __init__(self, who: str) -> None:
+        self.who = who
         self.step = ""
         self.written: dict[tuple[int, int], tuple[str, int]] = {}
+        self._errors: tuple[type[BaseException], ...] = (*self.failures, struct.error)
+
+    def _upload(self, index: int, sub: int, size: int) -> bytes:
+        raise NotImplementedError
+
+    def _download(self, index: int, sub: int, data: bytes) -> None:
+        raise NotImplementedError
+
+    def _abort_code(self, exc: BaseException) -> int | None:
+        """The SDO abort code of ``exc``, None if it is no abort."""
+        return None
+
+    def name_of(self, index: int, sub: int) -> str:
+        """The object's name, as read-back errors give it ("" where none is known)."""
+        return ""
 
     def _fail(self, what: str, exc: BaseException) -> DriveSetupError:
-        return DriveSetupError(
-            f"node {self.node.id}: {self.step}: {what}: {exc.__class__.__name__}: {exc}"
-        )
+        return DriveSetupError(f"{self.who}: {self.step}: {what}: {exc.__class__.__name__}: {exc}")
 
-    def read(self, index: int, sub: int, fmt: str) -> Any:
+    def read(self, index: int, sub: int, fmt: str) -> int:
         try:
-            data = self.node.sdo.upload(index, sub)
-            return struct.unpack_from(fmt, data)[0]
-        except (canopen.SdoAbortedError, canopen.SdoCommunicationError, struct.error) as exc:
+            data = self._upload(index, sub, struct.calcsize(fmt))
+            value: int = struct.unpack_from(fmt, data)[0]
+        except self._errors as exc:
             raise self._fail(f"reading 0x{index:04X}:{sub}", exc) from exc
+        return value
+
+    def write(self, index: int, sub: int, fmt: str, value: int) -> None:
+        try:
+            self._download(index, sub, struct.pack(fmt, value))
+        except self._errors as exc:
+            raise self._fail(f"writing 0x{index:04X}:{sub} = {value}", exc) from exc
+        self.written[(index, sub)] = (fmt, value)
 
     def write_unless_absent(self, index: int, sub: int, fmt: str, value: int) -> bool:
         """``write``, but False (nothing written, nothing to read back) when the drive
         has no such object (SDO abort 0x06020000)."""
         try:
-            self.node.sdo.download(index, sub, struct.pack(fmt, value))
-        except canopen.SdoAbortedError as exc:
-            if exc.code == ABORT_NO_OBJECT:
+            self.write(index, sub, fmt, value)
+        except DriveSetupError as exc:
+            cause = exc.__cause__
+            if cause is not None and self._abort_code(cause) == ABORT_NO_OBJECT:
                 return False
-            raise self._fail(f"writing 0x{index:04X}:{sub} = {value}", exc) from exc
-        except (canopen.SdoCommunicationError, struct.error) as exc:
-            raise self._fail(f"writing 0x{index:04X}:{sub} = {value}", exc) from exc
-        self.written[(index, sub)] = (fmt, value)
+            raise
         return True
 
-    def write(self, index: int, sub: int, fmt: str, value: int) -> None:
-        try:
-            self.node.sdo.download(index, sub, struct.pack(fmt, value))
-        except (canopen.SdoAbortedError, canopen.SdoCommunicationError, struct.error) as exc:
-            raise self._fail(f"writing 0x{index:04X}:{sub} = {value}", exc) from exc
-        self.written[(index, sub)] = (fmt, value)
+    def read_back(self, extra: Sequence[tuple[int, int, str, int, str]] = ()) -> None:
+        """Read every object written (its last value) and the ``extra`` checks back; one
+        ``DriveSetupError`` lists every mismatch (drive, index:sub, name, wrote, read)."""
+        checks = [(i, s, f, v, "") for (i, s), (f, v) in self.written.items()]
+        checks.extend(extra)
+        wrong = []
+        for index, sub, fmt, want, note in checks:
+            got = self.read(index, sub, fmt)
+            if got != want:
+                name = self.name_of(index, sub)
+                label = f"0x{index:04X}:{sub}" + (f" {name}" if name else "")
+                wrong.append(f"{label}: wrote {show_value(index, fmt, want)}{note}, "
+                             f"read {show_value(index, fmt, got)}")  # fmt: skip
+        if wrong:
+            many = f" {len(wrong)} objects differ:" if len(wrong) > 1 else ""
+            raise DriveSetupError(f"{self.who}: read-back:{many} " + "; ".join(wrong))
+
+
+class _Sdo(ObjectAccess):
+    """CANopen SDO access to one node (python-canopen's client)."""
+
+    failures = (canopen.SdoAbortedError, canopen.SdoCommunicationError)
+
+    def __init__(self, node: canopen.RemoteNode, od: canopen.ObjectDictionary) -> None:
+        super().__init__(f"node {node.id}")
+        self.node = node
+        self.od = od
+
+    def _upload(self, index: int, sub: int, size: int) -> bytes:
+        return bytes(self.node.sdo.upload(index, sub))
+
+    def _download(self, index: int, sub: int, data: bytes) -> None:
+        self.node.sdo.download(index, sub, data)
+
+    def _abort_code(self, exc: BaseException) -> int | None:
+        return exc.code if isinstance(exc, canopen.SdoAbortedError) else None
+
+    def name_of(self, index: int, sub: int) -> str:
+        return object_name(self.od, index, sub)
 
 
 def object_name(od: canopen.ObjectDictionary, index: int, sub: int) -> str:
@@ -177,28 +232,9 @@ def show_value(index: int, fmt: str, value: int) -> str:
     return text
 
 
-def read_back(
-    sdo: _Sdo, od: canopen.ObjectDictionary, extra: tuple[tuple[int, int, str, int, str], ...]
+def _map_pdo(
+    sdo: ObjectAccess, comm: int, mapping: int, cob_id: int, entries: tuple[int, ...]
 ) -> None:
-    """Read every object written (its last value) and the ``extra`` checks back; one
-    ``DriveSetupError`` lists every mismatch (node, index:sub, EDS name, wrote, read)."""
-    checks = [(i, s, f, v, "") for (i, s), (f, v) in sdo.written.items()]
-    checks.extend(extra)
-    wrong = []
-    for index, sub, fmt, want, note in checks:
-        got = sdo.read(index, sub, fmt)
-        if got != want:
-            wrote = f"wrote {show_value(index, fmt, want)}{note}"
-            wrong.append(
-                f"0x{index:04X}:{sub} {object_name(od, index, sub)}: {wrote}, "
-                f"read {show_value(index, fmt, got)}"
-            )
-    if wrong:
-        many = f" {len(wrong)} objects differ:" if len(wrong) > 1 else ""
-        raise DriveSetupError(f"node {sdo.node.id}: read-back:{many} " + "; ".join(wrong))
-
-
-def _map_pdo(sdo: _Sdo, comm: int, mapping: int, cob_id: int, entries: tuple[int, ...]) -> None:
     """Invalidate → sub0 = 0 → entries → sub0 = n → synchronous on every SYNC → valid."""
     sdo.write(comm, 1, "<I", cob_id | PDO_DISABLED)
     sdo.write(mapping, 0, "<B", 0)
@@ -207,6 +243,30 @@ def _map_pdo(sdo: _Sdo, comm: int, mapping: int, cob_id: int, entries: tuple[int
     sdo.write(mapping, 0, "<B", len(entries))
     sdo.write(comm, 2, "<B", 1)
     sdo.write(comm, 1, "<I", cob_id)
+
+
+class TorqueSetup(Protocol):
+    """What ``configure_torque`` reads of a drive's set-up (``Epos3Setup`` on CAN,
+    ``dmcd.drives.ethercat_backend.EcatSetup`` over CoE)."""
+
+    @property
+    def polarity(self) -> int: ...
+    @property
+    def rated_torque_mnm(self) -> int: ...
+    @property
+    def rated_torque_nm(self) -> float: ...
+    @property
+    def max_torque_permille(self) -> int: ...
+    @property
+    def current_limit_ma(self) -> int: ...
+
+
+def mode_spec(prof: DriveProfile, mode: str, who: str) -> ModeSpec:
+    """The profile's mode ``mode``; ``DriveSetupError`` naming the drive and the allowed."""
+    try:
+        return prof.mode(mode)
+    except ConfigError as exc:
+        raise DriveSetupError(f"{who}: {exc}") from exc
 
 
 def configure(
@@ -226,7 +286,7 @@ def configure(
     node = canopen.RemoteNode(setup.node_id, od)
     network.add_node(node)
     node.sdo.RESPONSE_TIMEOUT = setup.sdo_timeout_s
-    sdo = _Sdo(node)
+    sdo = _Sdo(node, od)
     nid = setup.node_id
 
     def step(name: str) -> None:
@@ -246,35 +306,57 @@ def configure(
         cob = sdo.read(comm, 1, "<I")
         sdo.write(comm, 1, "<I", cob | PDO_DISABLED)
     step("TPDO1: statusword, position actual, torque/current actual on every SYNC")
-    try:
-        spec = prof.mode(setup.mode)
-    except ConfigError as exc:
-        raise DriveSetupError(f"node {nid}: {exc}") from exc
+    spec = mode_spec(prof, setup.mode, sdo.who)
     _map_pdo(sdo, 0x1800, 0x1A00, COB_TPDO1 + nid, (0x60410010, 0x60640020, spec.actual))
     step("RPDO1: controlword, target torque/current, synchronous")
     _map_pdo(sdo, 0x1400, 0x1600, COB_RPDO1 + nid, (0x60400010, spec.target))
     step("cycle period: 0x1006 communication cycle period, 0x60C2 interpolation period")
     sdo.write(0x1006, 0, "<I", setup.period_us)
-    value, index = interpolation_period(setup.period_us)
-    sdo.write(0x60C2, 1, "<B", value)
-    sdo.write(0x60C2, 2, "<b", index)
+    write_interpolation_period(sdo, setup.period_us)
     step("drive-side protection: heartbeat consumer, producer heartbeat, abort connection")
     sdo.write(0x1016, 1, "<I", (setup.master_node_id << 16) | setup.heartbeat_timeout_ms)
     sdo.write(0x1017, 0, "<H", setup.drive_heartbeat_ms)
     sdo.write(0x6007, 0, "<h", ABORT_OPTION[setup.abort_connection])
+    configure_torque(sdo, prof, spec, setup, step)
+    step("read-back")
+    sdo.read_back(((0x6061, 0, "<b", spec.code, " to 0x6060"),))
+    step("NMT operational")
+    node.nmt.state = "OPERATIONAL"
+    return node
+
+
+def write_interpolation_period(access: ObjectAccess, period_us: int) -> None:
+    """0x60C2:1 / :2 for the cycle (``interpolation_period``)."""
+    value, index = interpolation_period(period_us)
+    access.write(0x60C2, 1, "<B", value)
+    access.write(0x60C2, 2, "<b", index)
+
+
+def configure_torque(
+    access: ObjectAccess,
+    prof: DriveProfile,
+    spec: ModeSpec,
+    setup: TorqueSetup,
+    step: Callable[[str], None],
+) -> None:
+    """What the profile says of polarity, mode and torque, the same over CAN and CoE:
+    polarity 0x607E (where the profile has it; a reversed motor on a drive without it
+    is refused), 0x6060 = the mode, the rated torque (written, or the drive's own read
+    and compared with ``rated_torque_nm``), the maximum torque (where the profile has
+    it) and the output current limit (in current mode, and on a drive without a
+    maximum-torque object: then it is the drive's own torque limit)."""
     step("polarity")
     if setup.polarity and not prof.polarity:
         raise DriveSetupError(
-            f"node {nid}: polarity: drives.profile {prof.name} has no 0x607E: a reversed "
+            f"{access.who}: polarity: drives.profile {prof.name} has no 0x607E: a reversed "
             "motor is set in the vendor's tool (docs/commissioning.md), drives.polarity normal"
         )
     if setup.polarity:
-        sdo.write(0x607E, 0, "<B", setup.polarity)
+        access.write(0x607E, 0, "<B", setup.polarity)
     elif prof.polarity:  # a drive without 0x607E (e.g. an EPOS2) can only run normal polarity
-        sdo.write_unless_absent(0x607E, 0, "<B", 0)
+        access.write_unless_absent(0x607E, 0, "<B", 0)
     step("mode of operation")
-    mode = spec.code
-    sdo.write(0x6060, 0, "<b", mode)
+    access.write(0x6060, 0, "<b", spec.code)
     step("torque limits")
     rated_nm = setup.rated_torque_nm or setup.rated_torque_mnm / 1000.0
     rated = prof.rated_torque
@@ -282,66 +364,89 @@ def configure(
         # in mN·m exactly today's value; another unit from the configuration's N·m
         milli = rated.unit_si == 1e-3
         value = setup.rated_torque_mnm if milli else round(rated_nm / rated.unit_si)
-        sdo.write(rated.index, rated.sub, rated.fmt, value)
+        access.write(rated.index, rated.sub, rated.fmt, value)
     elif rated is not None and spec.name == "cst":  # ‰ refer to the drive's own value
-        check_rated_torque(sdo, prof, rated_nm)
+        check_rated_torque(access, prof, rated_nm)
     if prof.max_torque is not None:
         m = prof.max_torque
-        sdo.write(m.index, m.sub, m.fmt, setup.max_torque_permille)
-    if setup.mode == "current" and prof.current_limit is not None:
-        # an EPOS limits current mode by its output current limit
-        c = prof.current_limit
-        sdo.write(c.index, c.sub, c.fmt, setup.current_limit_ma)
-    step("read-back")
-    read_back(sdo, od, ((0x6061, 0, "<b", mode, " to 0x6060"),))
-    step("NMT operational")
-    node.nmt.state = "OPERATIONAL"
-    return node
+        access.write(m.index, m.sub, m.fmt, setup.max_torque_permille)
+    limit = prof.current_limit
+    if limit is not None and (spec.name == "current" or prof.max_torque is None):
+        # an EPOS limits current mode, and any mode where it has no 0x6072, by its
+        # output current limit
+        access.write(limit.index, limit.sub, limit.fmt, setup.current_limit_ma)
 
 
-def check_identity(sdo: _Sdo, prof: DriveProfile, product_code: int | None = None) -> None:
+def expected_identity(prof: DriveProfile, product_code: int | None = None) -> Identity:
+    """The profile's identity; ``product_code`` (``drives.product_code``) pins 0x1018:2."""
+    ident = prof.identity
+    if product_code is None:
+        return ident
+    return Identity(ident.vendor_id, (product_code,), 0xFFFFFFFF,
+                    ident.device_type, ident.device_type_mask)  # fmt: skip
+
+
+def identity_error(
+    who: str, vendor: int, product: int, prof: DriveProfile, product_code: int | None = None
+) -> DriveSetupError | None:
+    """None if ``vendor`` / ``product`` (0x1018:1/:2, or an EtherCAT slave's SII) are
+    the profile's (``product_code`` pins the product); else the error naming the drive,
+    the profile and both identities, expected and found, in hex."""
+    ident = expected_identity(prof, product_code)
+    checked = bool(ident.product_codes)
+    if vendor == ident.vendor_id and not (checked and not ident.product_matches(product)):
+        return None
+    return DriveSetupError(
+        f"{who}: identity check: vendor id 0x{vendor:08X}, product code 0x{product:08X} "
+        f"found; expected vendor id 0x{ident.vendor_id:08X}, {ident.expected_products()} "
+        f"(drives.profile {prof.name}: {prof.title})"
+    )
+
+
+def check_identity(
+    access: ObjectAccess, prof: DriveProfile, product_code: int | None = None
+) -> None:
     """0x1018:1 and :2 against the profile's identity (``product_code`` pins :2 exactly),
     then 0x1000's CiA 402 profile number. A mismatch raises ``DriveSetupError`` naming
-    the node, the profile and both identities (expected and found) in hex."""
+    the drive, the profile and both identities (expected and found) in hex."""
+    vendor = access.read(0x1018, 1, "<I")
+    product = access.read(0x1018, 2, "<I")
+    error = identity_error(access.who, vendor, product, prof, product_code)
+    if error is not None:
+        raise error
     ident = prof.identity
-    if product_code is not None:
-        ident = Identity(ident.vendor_id, (product_code,), 0xFFFFFFFF,
-                         ident.device_type, ident.device_type_mask)  # fmt: skip
-    vendor = sdo.read(0x1018, 1, "<I")
-    product = sdo.read(0x1018, 2, "<I")
-    checked = bool(ident.product_codes)
-    if vendor != ident.vendor_id or (checked and not ident.product_matches(product)):
-        raise DriveSetupError(
-            f"node {sdo.node.id}: identity check: vendor id 0x{vendor:08X}, product code "
-            f"0x{product:08X} found; expected vendor id 0x{ident.vendor_id:08X}, "
-            f"{ident.expected_products()} (drives.profile {prof.name}: {prof.title})"
-        )
-    device = sdo.read(0x1000, 0, "<I")
+    device = access.read(0x1000, 0, "<I")
     mask = ident.device_type_mask
     if device & mask != ident.device_type & mask:
         raise DriveSetupError(
-            f"node {sdo.node.id}: identity check: device type 0x{device:08X} is not a CiA 402 "
+            f"{access.who}: identity check: device type 0x{device:08X} is not a CiA 402 "
             f"drive (expected 0x{ident.device_type:08X} & 0x{mask:08X})"
         )
 
 
-def check_rated_torque(sdo: _Sdo, prof: DriveProfile, rated_nm: float) -> None:
+UNIT_NAMES = {1e-3: "mN·m", 1e-6: "µN·m"}
+
+
+def check_rated_torque(access: ObjectAccess, prof: DriveProfile, rated_nm: float) -> None:
     """Read the drive's own rated torque (the object its ‰ refer to, set from its motor
     data in the vendor's tool) and refuse one that is not ``rated_nm`` (drives.rated_
-    torque_nm) within ``RATED_TORQUE_TOLERANCE``: dmcd's ‰ would be off by that ratio."""
+    torque_nm) within ``RATED_TORQUE_TOLERANCE``: dmcd's ‰ would be off by that ratio.
+    The error names the drive, the object, its value in its unit and in N·m, and the
+    configuration's."""
     rated = prof.rated_torque
     assert rated is not None
-    raw = sdo.read(rated.index, rated.sub, rated.fmt)
+    raw = access.read(rated.index, rated.sub, rated.fmt)
     found_nm = raw * rated.unit_si
     tolerance_nm = RATED_TORQUE_TOLERANCE * rated_nm
     if abs(found_nm - rated_nm) <= tolerance_nm:
         return
     hint = ""
-    for other, unit in ((1e-3, "mN·m"), (1e-6, "µN·m")):
+    for other, unit in UNIT_NAMES.items():
         if other != rated.unit_si and abs(raw * other - rated_nm) <= tolerance_nm:
             hint = f"; read as {unit} it would match: check the unit (docs/commissioning.md)"
+    unit = UNIT_NAMES.get(rated.unit_si, f"× {rated.unit_si:g} N·m")
     raise DriveSetupError(
-        f"node {sdo.node.id}: rated torque {rated} reads {raw} = {found_nm:.6g} N·m "
+        f"{access.who}: rated torque {rated} reads {raw} {unit} = {found_nm:.6g} N·m "
         f"(drives.profile {prof.name}), drives.rated_torque_nm is {rated_nm:.6g} N·m: set the "
         f"motor data in the vendor's tool or drives.rated_torque_nm to agree{hint}"
     )

@@ -9,18 +9,26 @@ targets, faults, the output codec). The chain's slaves, in chain order, are posi
 (1, 2) is the first two slaves next to the master; a second axis on the same interface
 takes e.g. (3, 4)).
 
-Set-up (``open_chain``): the interface opened, ``config_init`` (SOEM brings every slave
-to PRE-OP), the count and each slave's identity checked against the SII (vendor 0xFB,
-product 0x64400000; a mismatch is refused naming both), then per slave over CoE in
-PRE-OP (``configure_slave``, SOEM's PRE-OP → SAFE-OP hook, so ``reconfig`` runs it
-again): power stage off, RxPDO 0x1600 (controlword 0x6040, target torque 0x6071) into
-0x1C12, TxPDO 0x1A00 (statusword 0x6041, position actual 0x6064, torque actual 0x6077)
-into 0x1C13, each written clear count → entries → count, the interpolation period
-0x60C2 = the cycle, abort-connection 0x6007 (where the object exists), polarity 0x607E,
-mode 0x6060 = 10 (CST), rated torque 0x6076 and maximum torque 0x6072; all read back
-(and the mode display 0x6061). Then ``config_map``, the SM (process-data) watchdog
-written (ESC 0x0420, in units of the divider 0x0400) and read back with SM2's watchdog
-enable bit, SAFE-OP, OP (``state_check``).
+Set-up (``open_chain``), as the slaves' drive profile (``drives.profile``, an EtherCAT
+one: ``epos3-ethercat``, ``dmcd.drives.profiles``) says: the interface opened,
+``config_init`` (SOEM brings every slave to PRE-OP), the count and each slave's identity
+in its SII checked against the profile's (vendor 0xFB, product 0x64400000;
+``drives.product_code`` pins the product; a mismatch is refused naming both), then per
+slave over CoE in PRE-OP (``configure_slave``, SOEM's PRE-OP → SAFE-OP hook, so
+``reconfig`` runs it again): the identity again from the dictionary (0x1018:1/:2,
+0x1000), power stage off, RxPDO 0x1600 (controlword 0x6040, the profile's torque target
+0x6071) into 0x1C12, TxPDO 0x1A00 (statusword 0x6041, position actual 0x6064, torque
+actual 0x6077) into 0x1C13, each written clear count → entries → count, the
+interpolation period 0x60C2 = the cycle, abort-connection 0x6007 (where the object
+exists), then what ``dmcd.drives.epos3.configure_torque`` does on CAN too: polarity
+0x607E where the profile has it (the real EPOS3 has none: EPOS Studio's direction), the
+mode 0x6060 = 10 (CST), the rated torque (``epos3-ethercat``: 0x2076, read-only, µN·m,
+read and refused unless it is ``drives.rated_torque_nm`` within 1 %) and, as there is
+no 0x6072, the output current limit 0x6410:2 = ``drives.current_limit_a`` as the drive's
+own limit beside dmcd's clamp; all read back (and the mode display 0x6061). Then
+``config_map``, the SM (process-data) watchdog written (ESC 0x0420, in units of the
+divider 0x0400) and read back with SM2's watchdog enable bit, SAFE-OP, OP
+(``state_check``).
 
 Synchronisation: SM-synchronous (the slave acts on the frame's arrival, SM2 event), not
 DC SYNC0. Why: dmcd's cycle has the same shape as on CAN, where the SYNC frame is the
@@ -61,7 +69,7 @@ import math
 import struct
 import threading
 from collections import Counter, deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -71,30 +79,31 @@ from dmcd.drives import cia402
 from dmcd.drives.anomalies import report_grown
 from dmcd.drives.canopen_backend import HOLD_WORD, SW_FOLLOWS, BusHold
 from dmcd.drives.epos3 import (
-    ABORT_NO_OBJECT,
     ABORT_OPTION,
     RPDO1,
     TPDO1,
     DriveSetupError,
-    interpolation_period,
+    ObjectAccess,
+    check_identity,
+    configure_torque,
+    identity_error,
+    mode_spec,
+    write_interpolation_period,
 )
 from dmcd.drives.interface import Feedback
-from dmcd.drives.profiles import MODE_CST
+from dmcd.drives.profiles import DEFAULT_ETHERCAT_PROFILE, DriveProfile, profile
 from dmcd.drives.units import INT16_MAX, Units
 
 log = structlog.get_logger("dmcd.drives")
-
-VENDOR_MAXON = 0x000000FB
-PRODUCT_EPOS3_ETHERCAT = 0x64400000
-"""The EPOS3 70/10 EtherCAT (maxon's ESI; other masters name it so)."""
 
 RX_PDO = 0x1600
 TX_PDO = 0x1A00
 RX_ASSIGN = 0x1C12
 TX_ASSIGN = 0x1C13
-RX_MAP = (0x60400010, 0x60710010)  # controlword, target torque (‰ of the rated torque)
-TX_MAP = (0x60410010, 0x60640020, 0x60770010)  # statusword, position actual, torque actual
-assert RPDO1.size == 4 and TPDO1.size == 8  # the CAN codecs: the same objects, same order
+CONTROLWORD, STATUSWORD, POSITION_ACTUAL = 0x60400010, 0x60410010, 0x60640020
+# the outputs: controlword, the profile's torque target (0x6071 ‰ of the rated torque);
+# the inputs: statusword, position actual, its torque actual (0x6077): the CAN codecs
+assert RPDO1.size == 4 and TPDO1.size == 8
 
 # SOEM's state numbers (pysoem.*_STATE), here so that nothing but ``open_chain`` imports it
 INIT, PRE_OP, SAFE_OP, OP, STATE_ERROR = 0x01, 0x02, 0x04, 0x08, 0x10
@@ -203,41 +212,32 @@ class EcatSetup:
     polarity: int = 0
     watchdog_ms: float = 100.0  # the SM watchdog: no process data this long → SAFE-OP
     sdo_timeout_s: float = 0.5
+    profile: str = DEFAULT_ETHERCAT_PROFILE  # dmcd.drives.profiles: what differs
+    mode: str = "cst"
+    rated_torque_nm: float = 0.0  # 0: rated_torque_mnm / 1000 (a drive's own is compared)
+    current_limit_ma: int = 20000  # the output current limit (where the profile writes it)
+    product_code: int | None = None  # pins 0x1018:2 exactly (drives.product_code)
 
 
-class Coe:
-    """CoE SDO access to one slave; every failure a ``DriveSetupError`` naming the slave
-    and the step; ``written`` keeps the last value of each object, for the read-back."""
+class Coe(ObjectAccess):
+    """CoE SDO access to one slave through SOEM (``dmcd.drives.epos3.ObjectAccess``:
+    every failure a ``DriveSetupError`` naming the slave and the step, ``written`` for
+    the read-back)."""
 
     def __init__(self, slave: SlaveLike, position: int) -> None:
+        super().__init__(f"EtherCAT slave {position}")
         self.slave = slave
         self.position = position
-        self.step = ""
-        self.written: dict[tuple[int, int], tuple[str, int]] = {}
 
-    def _fail(self, what: str, exc: BaseException) -> DriveSetupError:
-        return DriveSetupError(f"EtherCAT slave {self.position}: {self.step}: {what}: "
-                               f"{exc.__class__.__name__}: {exc}")  # fmt: skip
+    def _upload(self, index: int, sub: int, size: int) -> bytes:
+        return bytes(self.slave.sdo_read(index, sub, size))
 
-    def read(self, index: int, sub: int, fmt: str) -> int:
-        try:
-            data = self.slave.sdo_read(index, sub, struct.calcsize(fmt))
-            value: int = struct.unpack_from(fmt, data)[0]
-        except Exception as exc:  # SdoError, WkcError, MailboxError, struct.error
-            raise self._fail(f"reading 0x{index:04X}:{sub}", exc) from exc
-        return value
+    def _download(self, index: int, sub: int, data: bytes) -> None:
+        self.slave.sdo_write(index, sub, data)
 
-    def write(self, index: int, sub: int, fmt: str, value: int, optional: bool = False) -> bool:
-        """Write ``value``; with ``optional`` a slave without the object (SDO abort
-        0x06020000) is no error (False: nothing written, nothing to read back)."""
-        try:
-            self.slave.sdo_write(index, sub, struct.pack(fmt, value))
-        except Exception as exc:
-            if optional and getattr(exc, "abort_code", None) == ABORT_NO_OBJECT:
-                return False
-            raise self._fail(f"writing 0x{index:04X}:{sub} = {value}", exc) from exc
-        self.written[(index, sub)] = (fmt, value)
-        return True
+    def _abort_code(self, exc: BaseException) -> int | None:
+        code = getattr(exc, "abort_code", None)  # pysoem.SdoError
+        return code if isinstance(code, int) else None
 
     def map_pdo(self, assign: int, pdo: int, entries: tuple[int, ...]) -> None:
         """The standard sequence: assignment count 0, mapping count 0, the entries, the
@@ -250,66 +250,58 @@ class Coe:
         self.write(assign, 1, "<H", pdo)
         self.write(assign, 0, "<B", 1)
 
-    def read_back(self, extra: Sequence[tuple[int, int, str, int, str]] = ()) -> None:
-        """Every object written, read again (its last value), and ``extra``; one error
-        lists every mismatch."""
-        checks = [(i, s, f, v, "") for (i, s), (f, v) in self.written.items()]
-        checks.extend(extra)
-        wrong = []
-        for index, sub, fmt, want, note in checks:
-            got = self.read(index, sub, fmt)
-            if got != want:
-                wrong.append(f"0x{index:04X}:{sub}: wrote {want}{note}, read {got}")
-        if wrong:
-            raise DriveSetupError(f"EtherCAT slave {self.position}: read-back: " + "; ".join(wrong))
 
-
-def check_identity(slaves: Sequence[SlaveLike], wanted: int) -> None:
-    """The chain has at least ``wanted`` slaves, each an EPOS3 70/10 EtherCAT (SII)."""
+def check_chain(slaves: Sequence[SlaveLike], setups: Mapping[int, EcatSetup]) -> None:
+    """The chain has a slave at every position ``setups`` names, each with the identity
+    of its profile in its SII (vendor, product code; ``product_code`` pins it)."""
+    wanted = max(setups)
     if len(slaves) < wanted:
         raise DriveSetupError(
             f"EtherCAT: {len(slaves)} slave(s) found, the configuration needs {wanted} "
             "(drives.node_ids are chain positions 1..N)"
         )
-    for pos, s in enumerate(slaves[:wanted], start=1):
-        if (s.man, s.id) != (VENDOR_MAXON, PRODUCT_EPOS3_ETHERCAT):
-            raise DriveSetupError(
-                f"EtherCAT slave {pos} ({s.name!r}): identity vendor 0x{s.man:08X} product "
-                f"0x{s.id:08X}, expected vendor 0x{VENDOR_MAXON:08X} product "
-                f"0x{PRODUCT_EPOS3_ETHERCAT:08X} (EPOS3 70/10 EtherCAT)"
-            )
+    for pos, setup in sorted(setups.items()):
+        s = slaves[pos - 1]
+        prof = ethercat_profile(setup, f"EtherCAT slave {pos}")
+        error = identity_error(f"EtherCAT slave {pos} ({s.name!r}, SII)", s.man, s.id, prof,
+                               setup.product_code)  # fmt: skip
+        if error is not None:
+            raise error
+
+
+def ethercat_profile(setup: EcatSetup, who: str) -> DriveProfile:
+    """The set-up's profile; an error unless it is an EtherCAT drive's."""
+    prof = profile(setup.profile)
+    if prof.transport != "ethercat":
+        raise DriveSetupError(f"{who}: drives.profile {prof.name} is a {prof.transport} "
+                              "drive, not an EtherCAT one")  # fmt: skip
+    return prof
 
 
 def configure_slave(slave: SlaveLike, setup: EcatSetup) -> Coe:
     """The CoE set-up of one slave in PRE-OP (see the module docstring), read back."""
     coe = Coe(slave, setup.position)
-    coe.step = "identity (0x1018)"
-    for sub, want, what in ((1, VENDOR_MAXON, "vendor"), (2, PRODUCT_EPOS3_ETHERCAT, "product")):
-        got = coe.read(0x1018, sub, "<I")
-        if got != want:
-            raise DriveSetupError(f"EtherCAT slave {setup.position}: 0x1018:{sub} {what} "
-                                  f"0x{got:08X}, expected 0x{want:08X}")  # fmt: skip
-    coe.step = "power stage off (controlword: disable voltage)"
+    prof = ethercat_profile(setup, coe.who)
+    spec = mode_spec(prof, setup.mode, coe.who)
+
+    def step(name: str) -> None:
+        coe.step = name
+
+    step("identity check (0x1018, 0x1000)")
+    check_identity(coe, prof, setup.product_code)
+    step("power stage off (controlword: disable voltage)")
     coe.write(0x6040, 0, "<H", cia402.CW_DISABLE_VOLTAGE)
-    coe.step = "RxPDO 0x1600 (controlword, target torque) into 0x1C12"
-    coe.map_pdo(RX_ASSIGN, RX_PDO, RX_MAP)
-    coe.step = "TxPDO 0x1A00 (statusword, position actual, torque actual) into 0x1C13"
-    coe.map_pdo(TX_ASSIGN, TX_PDO, TX_MAP)
-    coe.step = "interpolation period 0x60C2"
-    value, index = interpolation_period(setup.period_us)
-    coe.write(0x60C2, 1, "<B", value)
-    coe.write(0x60C2, 2, "<b", index)
-    coe.step = "abort connection option 0x6007"
-    coe.write(0x6007, 0, "<h", ABORT_OPTION[setup.abort_connection], optional=True)
-    coe.step = "polarity 0x607E"
-    coe.write(0x607E, 0, "<B", setup.polarity, optional=not setup.polarity)
-    coe.step = "mode of operation 0x6060 (CST)"
-    coe.write(0x6060, 0, "<b", MODE_CST)
-    coe.step = "torque limits (0x6076 rated torque, 0x6072 max torque)"
-    coe.write(0x6076, 0, "<I", setup.rated_torque_mnm)
-    coe.write(0x6072, 0, "<H", setup.max_torque_permille)
-    coe.step = "read-back"
-    coe.read_back(((0x6061, 0, "<b", MODE_CST, " to 0x6060"),))
+    step("RxPDO 0x1600 (controlword, target torque) into 0x1C12")
+    coe.map_pdo(RX_ASSIGN, RX_PDO, (CONTROLWORD, spec.target))
+    step("TxPDO 0x1A00 (statusword, position actual, torque actual) into 0x1C13")
+    coe.map_pdo(TX_ASSIGN, TX_PDO, (STATUSWORD, POSITION_ACTUAL, spec.actual))
+    step("interpolation period 0x60C2")
+    write_interpolation_period(coe, setup.period_us)
+    step("abort connection option 0x6007")
+    coe.write_unless_absent(0x6007, 0, "<h", ABORT_OPTION[setup.abort_connection])
+    configure_torque(coe, prof, spec, setup, step)
+    step("read-back")
+    coe.read_back(((0x6061, 0, "<b", spec.code, " to 0x6060"),))
     return coe
 
 
@@ -859,7 +851,7 @@ def open_chain(
             raise DriveSetupError(f"EtherCAT {ifname}: no slave answers (config_init "
                                   f"returned {found}: no frame came back)")  # fmt: skip
         slaves = list(master.slaves)
-        check_identity(slaves, max(setups))
+        check_chain(slaves, setups)
         errors: list[BaseException] = []
 
         def hook(setup: EcatSetup) -> Callable[[Any], None]:

@@ -4,8 +4,11 @@ A profile names the transport, the identity the drive must report (0x1018:1 vend
 0x1018:2 product code, 0x1000 device type), the torque modes it has and, per mode, the
 object that carries the command and its unit, the rated-torque object (written by dmcd,
 or only read and checked) and the motor-data objects (current limit, torque constant).
-The master's set-up (``dmcd.drives.epos3.configure``) and the simulated drives
-(``dmcd.sim``) both read it, so that they cannot disagree.
+The master's set-up (``dmcd.drives.epos3.configure`` over CAN,
+``dmcd.drives.ethercat_backend.configure_slave`` over CoE, both through
+``dmcd.drives.epos3.configure_torque``) and the simulated drives (``dmcd.sim``, and
+``dmcd.sim.ethercat.objects`` for the EtherCAT dictionary) read it, so that they cannot
+disagree.
 
 Where each fact comes from (docs/commissioning.md "Sources" has the full list):
 
@@ -118,8 +121,10 @@ class DriveProfile:
     it (dmcd's EPOS3 model), False: it is the drive's own motor data (set with EPOS
     Studio) and dmcd reads it and refuses a value that is not ``drives.rated_torque_nm``
     within ``RATED_TORQUE_TOLERANCE``. ``max_torque`` 0x6072 (‰, written) where the drive
-    has it. ``current_limit`` is written in current mode (the drive's output current
-    limit), ``torque_constant`` is where the drive keeps Kt (not written by dmcd).
+    has it. ``current_limit`` (the drive's output current limit) is written in current
+    mode, and in every mode on a drive without ``max_torque``: then it is the drive's
+    own torque limit beside dmcd's clamp. ``torque_constant`` is where the drive keeps
+    Kt (not written by dmcd).
     ``polarity`` 0x607E where the drive has it (else only normal polarity is possible
     from dmcd; a reversed motor is then set in EPOS Studio). ``heartbeat``: CiA 301
     heartbeat consumer/producer (CAN); EtherCAT has the SM watchdog instead.
@@ -210,7 +215,7 @@ PROFILES: dict[str, DriveProfile] = {
             torque_constant=ObjectRef(0x6410, 6, "<I", _UNM),
             polarity=False,  # no 0x607E in [XDC]: EPOS Studio's direction setting
             heartbeat=False,  # the SM watchdog (0x0400/0x0420) instead
-            simulated=False,  # dmcd.sim.ethercat (issue 14, E1)
+            simulated=False,  # no CAN simulation; dmcd.sim.ethercat has its slaves
         ),
         DriveProfile(
             name="epos4-can",
@@ -249,7 +254,16 @@ PROFILES: dict[str, DriveProfile] = {
 """Every profile, by name (frozen dataclasses; do not mutate the dict)."""
 
 DEFAULT_PROFILE = "epos3-can"
-"""Today's set-up: every configuration without ``drives.profile`` keeps it."""
+"""Today's set-up: every configuration on a CAN bus without ``drives.profile`` keeps it."""
+
+DEFAULT_ETHERCAT_PROFILE = "epos3-ethercat"
+"""What a configuration on ``drives.bus: ethercat`` without ``drives.profile`` gets: the
+EPOS3 70/10 EtherCAT, the one drive dmcd's EtherCAT master was written for."""
+
+
+def default_profile(bus: str) -> str:
+    """The profile of a configuration that names none: it follows ``drives.bus``."""
+    return DEFAULT_ETHERCAT_PROFILE if bus == "ethercat" else DEFAULT_PROFILE
 
 
 def profile(name: str) -> DriveProfile:

@@ -8,8 +8,15 @@ when none came for the consumer time), then apply the abort-connection option 0x
 Worst case: the master dies just after a heartbeat, holding both motors at full torque;
 the cart accelerates for the whole consumer time.
 
-``python -m dmcd.drives.safety config/cart.yaml`` prints the figures for a
-configuration; ``tests/test_drive_safety.py`` asserts the ones the README gives.
+On EtherCAT (``drives.bus: ethercat``) the drives' wait is their sync-manager watchdog
+(``drives.heartbeat_timeout_ms`` after the last process-data frame, then SAFE-OP and the
+torque off): the same distance for the same time; a stall is noticed once it exceeds
+the watchdog less one period (a frame goes out every period), and there is no CAN bus
+time to count.
+
+``python -m dmcd.drives.safety config/cart.yaml`` (EtherCAT) or ``config/cart-can.yaml``
+(CAN) prints the figures for a configuration; ``tests/test_drive_safety.py`` asserts the
+ones the README gives.
 """
 
 from __future__ import annotations
@@ -63,9 +70,9 @@ def full_torque_acceleration_m_s2(config: Config) -> float:
 
 
 def dead_master(config: Config, start_speed_m_s: float = 0.0) -> DeadMaster:
-    """The distance the cart covers at full torque during the drives' consumer time
-    ``drives.heartbeat_timeout_ms``, from ``start_speed_m_s`` (the direction of the
-    torque): ``v0·T + a·T²/2``."""
+    """The distance the cart covers at full torque during the drives' consumer time (on
+    EtherCAT their SM watchdog) ``drives.heartbeat_timeout_ms``, from ``start_speed_m_s``
+    (the direction of the torque): ``v0·T + a·T²/2``."""
     d = config.drives
     a = full_torque_acceleration_m_s2(config)
     wait = d.heartbeat_timeout_ms / 1000.0
@@ -75,8 +82,16 @@ def dead_master(config: Config, start_speed_m_s: float = 0.0) -> DeadMaster:
         start_speed_m_s=start_speed_m_s,
         speed_at_reaction_m_s=start_speed_m_s + a * wait,
         distance_m=start_speed_m_s * wait + 0.5 * a * wait * wait,
-        tolerated_stall_s=(d.heartbeat_timeout_ms - d.master_heartbeat_ms) / 1000.0,
+        tolerated_stall_s=wait - _sign_of_life_s(config),
     )
+
+
+def _sign_of_life_s(config: Config) -> float:
+    """How often the drives hear from a live master: its heartbeat on CAN, its
+    process-data frame (every period) on EtherCAT."""
+    if config.drives.bus == "ethercat":
+        return config.period_s
+    return config.drives.master_heartbeat_ms / 1000.0
 
 
 @dataclass(frozen=True)
@@ -113,19 +128,27 @@ def report(config: Config) -> str:
     """The figures, as the README quotes them."""
     d = config.drives
     rest, moving = dead_master(config), dead_master(config, config.move.vmax)
-    bus = bus_time(config)
+    stall = f"a master stall up to {rest.tolerated_stall_s * 1e3:.0f} ms goes unnoticed"
+    if d.bus == "ethercat":
+        watch = (f"EtherCAT: the slaves' SM watchdog {d.heartbeat_timeout_ms} ms "
+                 f"(drives.heartbeat_timeout_ms), a process-data frame every "
+                 f"{config.period_s * 1e3:g} ms: {stall}")  # fmt: skip
+        bus_line = "bus: EtherCAT, one process-data frame per cycle (no CAN bus time)"
+    else:
+        watch = (f"master heartbeat every {d.master_heartbeat_ms} ms, drives' consumer time "
+                 f"{d.heartbeat_timeout_ms} ms: {stall}")  # fmt: skip
+        bus = bus_time(config)
+        bus_line = (f"bus: {bus.per_cycle_us:.1f} µs per {bus.period_us:.0f} µs cycle "
+                    f"({100 * bus.load:.1f} %; {bus.worst_case_us:.1f} µs with worst-case "
+                    f"stuffing), heartbeats {bus.heartbeats_us:.1f} µs of it")  # fmt: skip
     return "\n".join((
         f"full torque: {rest.acceleration_m_s2:.2f} m/s² (2 × {d.torque_max_nm} N·m)",
-        f"master heartbeat every {d.master_heartbeat_ms} ms, drives' consumer time "
-        f"{d.heartbeat_timeout_ms} ms: a master stall up to {rest.tolerated_stall_s * 1e3:.0f} "
-        "ms goes unnoticed",
+        watch,
         f"dead master, from rest: {rest.distance_m * 1e3:.2f} mm, "
         f"{rest.speed_at_reaction_m_s:.3f} m/s when the drives react",
         f"dead master, from move.vmax {config.move.vmax} m/s: {moving.distance_m * 1e3:.2f} mm, "
         f"{moving.speed_at_reaction_m_s:.3f} m/s",
-        f"bus: {bus.per_cycle_us:.1f} µs per {bus.period_us:.0f} µs cycle "
-        f"({100 * bus.load:.1f} %; {bus.worst_case_us:.1f} µs with worst-case stuffing), "
-        f"heartbeats {bus.heartbeats_us:.1f} µs of it",
+        bus_line,
     ))  # fmt: skip
 
 

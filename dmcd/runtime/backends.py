@@ -249,9 +249,10 @@ def _open_real_bus(
 
 
 def ethercat_setups(config: Config) -> list[EcatSetup]:
-    """What each EtherCAT slave is set up with, in ``node_ids`` (chain position) order;
-    the SM watchdog is ``drives.heartbeat_timeout_ms``: the drive-side reaction to a dead
-    master, as the heartbeat consumer is on CAN."""
+    """What each EtherCAT slave is set up with, in ``node_ids`` (chain position) order,
+    as ``drives.profile`` says (``configure_slave``); the SM watchdog is
+    ``drives.heartbeat_timeout_ms``: the drive-side reaction to a dead master, as the
+    heartbeat consumer is on CAN."""
     d = config.drives
     units = d.units()
     return [
@@ -264,6 +265,11 @@ def ethercat_setups(config: Config) -> list[EcatSetup]:
             polarity=POLARITY_REVERSED if polarity == "reversed" else 0,
             watchdog_ms=float(d.heartbeat_timeout_ms),
             sdo_timeout_s=d.sdo_timeout_s,
+            profile=d.profile,
+            mode=d.mode,
+            rated_torque_nm=d.rated_torque_nm,
+            current_limit_ma=round(d.current_limit_a * 1000.0),
+            product_code=d.product_code or None,
         )
         for position, polarity in zip(d.node_ids, d.polarity, strict=True)
     ]

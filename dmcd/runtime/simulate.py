@@ -72,9 +72,10 @@ def simulate(
         raise ConfigError(
             f"--duration gives {cycles} cycles at period_s={period}; at most {MAX_CYCLES}"
         )
-    if config.drives.bus == "socketcan":
+    if config.drives.bus in ("socketcan", "ethercat"):  # real drives: never from simulate
         raise ConfigError(
-            "dmcd simulate needs the simulated cart: drives.bus socketcan is for dmcd run"
+            f"dmcd simulate needs the simulated cart: drives.bus {config.drives.bus} is for "
+            "dmcd run (--bus direct simulates the file's cart without its drives)"
         )
     if canlog is not None and config.drives.bus == "direct":
         raise ConfigError("--canlog needs a CAN bus: drives.bus is direct")

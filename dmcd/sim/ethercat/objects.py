@@ -11,7 +11,20 @@ The EtherCAT objects live here; every other object is the CAN simulation's (the
   size); a PDO up to the sync manager's room (``MAX_PDO_BITS``);
 - 0x6502 supported drive modes 0x3E5 (PP, PV, HM, IP, CSP, CSV, CST: bits 0, 2, 5..9):
   no maxon current mode over EtherCAT; 0x6060 takes 10 (CST) only, the one torque mode
-  the simulation has (others: 0x06090030).
+  the simulation has (others: 0x06090030);
+- the motor data as the ``epos3-ethercat`` profile has them from a real EPOS3's
+  dictionary ([XDC] in ``dmcd.drives.profiles``): 0x6410:1 nominal current (mA), :2
+  output current limit (mA), :6 torque constant (µN·m/A), and 0x2076 rated torque
+  (UNSIGNED32, µN·m, read-only: abort 0x06010002 on a write) = 0x6410:1 × 0x6410:6 /
+  1000, as the XDC's own values are (7580 mA × 13600 µN·m/A / 1000 = 103088). At power-on
+  the nominal current is the drive configuration's rated torque / torque constant, so
+  that 0x2076 is its ``rated_torque_nm``; the simulated drive's torque scale (the CAN
+  model's 0x6076, in mN·m, which the master cannot reach here) follows 0x2076, and its
+  CST limit (the model's 0x6072) the output current limit 0x6410:2 × the torque constant
+  (the real drive limits its torque so, having no 0x6072), at power-on and at each
+  write of 0x6410:1, :2 or :6;
+- no 0x6072, 0x6076 or 0x607E, as in the XDC: an upload or download aborts 0x06020000
+  (object does not exist), as a real slave answers.
 
 The process-data image of a slave is ``ProcessImage``: the assigned PDOs compiled into
 one little-endian ``struct`` each way with the getters / setters of the mapped objects.
@@ -26,6 +39,7 @@ from typing import Any
 
 from canopen import SdoAbortedError
 
+from dmcd.errors import ConfigError
 from dmcd.sim.ethercat.coe import SdoAbort
 from dmcd.sim.pdo import (
     ABORT_DEVICE_STATE,
@@ -48,6 +62,12 @@ ABORT_NO_SUBINDEX = 0x06090011
 ABORT_READ_ONLY = 0x06010002
 ABORT_LENGTH = 0x06070010
 _SM_TYPES = (1, 2, 3, 4)
+ABSENT = frozenset((0x6072, 0x6076, 0x607E))  # [XDC]: max torque, rated torque, polarity
+RATED_TORQUE = 0x2076  # UNSIGNED32 µN·m, read-only [XDC]
+MOTOR_DATA = 0x6410
+NOMINAL_CURRENT, OUTPUT_CURRENT_LIMIT, TORQUE_CONSTANT = 1, 2, 6  # 0x6410: mA, mA, µN·m/A
+_SCALE = 0x6076  # the CAN model's rated torque (mN·m): the simulated drive's ‰ scale
+_LIMIT = 0x6072  # the CAN model's max torque (‰): its CST limit
 
 
 @dataclass(frozen=True)
@@ -80,6 +100,34 @@ class EcatObjects:
                 glue.value(index, s) if present else 0 for s in range(1, MAX_MAPPED + 1)
             ]
             self.count[index] = glue.value(index, 0) if present else 0
+        cfg = drive.config
+        nominal_ma = round(cfg.rated_torque_nm / cfg.torque_constant_nm_per_a * 1e3)
+        if not 1 <= nominal_ma <= 0xFFFF:
+            raise ConfigError(
+                f"rated_torque_nm / torque_constant_nm_per_a = {nominal_ma} mA does not fit "
+                "0x6410:1 nominal current (UNSIGNED16 mA, 1..65535)"
+            )
+        glue.store(MOTOR_DATA, NOMINAL_CURRENT, nominal_ma)
+        self._follow_motor_data()
+
+    def rated_torque_unm(self) -> int:
+        """0x2076: nominal current (mA) × torque constant (µN·m/A) / 1000, in µN·m."""
+        glue = self.drive.glue
+        nominal_ma = int(glue.value(MOTOR_DATA, NOMINAL_CURRENT))
+        return nominal_ma * int(glue.value(MOTOR_DATA, TORQUE_CONSTANT)) // 1000
+
+    def _follow_motor_data(self) -> None:
+        """The CAN model's torque path from the motor data: its ‰ scale (0x6076, mN·m)
+        from 0x2076, and its CST limit (0x6072, ‰) from the output current limit
+        0x6410:2 × Kt, the real drive's one torque limit (it has no 0x6072)."""
+        glue = self.drive.glue
+        scale_mnm = round(self.rated_torque_unm() / 1000)
+        limit_ma = int(glue.value(MOTOR_DATA, OUTPUT_CURRENT_LIMIT))
+        kt_unm = int(glue.value(MOTOR_DATA, TORQUE_CONSTANT))
+        permille = limit_ma * kt_unm // (scale_mnm * 1000) if scale_mnm else 0
+        node = self.drive.node
+        node.set_data(_SCALE, 0, struct.pack("<I", scale_mnm))
+        node.set_data(_LIMIT, 0, struct.pack("<H", min(permille, 0xFFFF)))
 
     # ------------------------------------------------------------------ SDO
 
@@ -100,6 +148,12 @@ class EcatObjects:
             return struct.pack("<H" if index in (RX_ASSIGN, TX_ASSIGN) else "<I", entries[sub - 1])
         if index == 0x6502 and sub == 0:
             return struct.pack("<I", SUPPORTED_MODES)
+        if index == RATED_TORQUE:
+            if sub:
+                raise SdoAbort(ABORT_NO_SUBINDEX)
+            return struct.pack("<I", self.rated_torque_unm())
+        if index in ABSENT:
+            raise SdoAbort(ABORT_NO_OBJECT)
         try:
             return bytes(self.drive.node.get_data(index, sub, check_readable=True))
         except SdoAbortedError as exc:
@@ -107,8 +161,12 @@ class EcatObjects:
 
     def download(self, index: int, sub: int, data: bytes) -> None:
         """Write ``index:sub`` (raises SdoAbort)."""
-        if index in (0x1C00, 0x6502):
+        if index in ABSENT:
+            raise SdoAbort(ABORT_NO_OBJECT)
+        if index in (0x1C00, 0x6502) or (index, sub) == (RATED_TORQUE, 0):
             raise SdoAbort(ABORT_READ_ONLY)
+        if index == RATED_TORQUE:
+            raise SdoAbort(ABORT_NO_SUBINDEX)
         if index in self.entries:
             if not self._pre_op():
                 raise SdoAbort(ABORT_DEVICE_STATE)  # PDO configuration: in PRE-OP only
@@ -120,6 +178,8 @@ class EcatObjects:
             self.drive.node.set_data(index, sub, data, check_writable=True)
         except SdoAbortedError as exc:
             raise SdoAbort(exc.code) from exc
+        if index == MOTOR_DATA and sub in (NOMINAL_CURRENT, OUTPUT_CURRENT_LIMIT, TORQUE_CONSTANT):
+            self._follow_motor_data()  # 0x2076 or the torque limit changed
 
     def _write_list(self, index: int, sub: int, data: bytes) -> None:
         entries = self.entries[index]
