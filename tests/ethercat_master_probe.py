@@ -4,6 +4,7 @@ Run inside a private network namespace (``ip netns exec NS python THIS MASTER_IF
 SLAVES_IF``) by tests/test_ethercat_backend.py: starts ``dmcd sim-drives --bus ethercat``
 on SLAVES_IF, opens the backend on MASTER_IF (set-up, OP, enable), runs 300 cycles at
 1 ms with a small positive torque, then SIGKILLs the slaves and runs 20 more cycles.
+With ``--refusals``: the set-up refused, a wrong identity and a wrong rated torque.
 The receive timeout is generous (50 ms): the verdict must not depend on how the shared
 host schedules the two processes.
 """
@@ -22,11 +23,46 @@ from dmcd.runtime.backends import open_backend
 from dmcd.schema import Config
 
 
+def start_slaves(slaves_if: str, *sets: str) -> subprocess.Popen[str]:
+    argv = [sys.executable, "-m", "dmcd.cli", "sim-drives", "--bus", "ethercat",
+            "--channel", slaves_if, *(a for s in sets for a in ("--set", s))]  # fmt: skip
+    return subprocess.Popen(argv, stdout=subprocess.PIPE, text=True, env=dict(os.environ))
+
+
+def refusals(master_if: str, slaves_if: str) -> int:
+    """``--refusals``: the slaves' motor data say 0.2 N·m (0x2076 = 200000 µN·m); the
+    master, with the default 0.25 N·m, is set up twice: with drives.product_code pinned
+    to another product (refused at the SII identity), then as it is (refused at the
+    rated torque). Prints each error message."""
+    from dmcd.drives.epos3 import DriveSetupError
+
+    sim = start_slaves(slaves_if, "drives.rated_torque_nm=0.2")
+    out: dict[str, object] = {}
+    try:
+        assert sim.stdout is not None
+        ready = json.loads(sim.stdout.readline())
+        assert ready["event"] == "ready", ready
+        base = Config()
+        for key, product_code in (("identity", 0x64400001), ("rated_torque", 0)):
+            drives = dataclasses.replace(base.drives, bus="ethercat", channel=master_if,
+                                         rx_timeout_s=0.05, product_code=product_code)  # fmt: skip
+            try:
+                open_backend(dataclasses.replace(base, drives=drives), 0.0).close()
+                out[key] = None
+            except DriveSetupError as exc:
+                out[key] = str(exc)
+    finally:
+        sim.terminate()
+        sim.wait(10)
+    print(json.dumps(out))
+    return 0
+
+
 def main() -> int:
     master_if, slaves_if = sys.argv[1], sys.argv[2]
-    sim = subprocess.Popen([sys.executable, "-m", "dmcd.cli", "sim-drives", "--bus", "ethercat",
-                            "--channel", slaves_if], stdout=subprocess.PIPE, text=True,
-                           env=dict(os.environ))  # fmt: skip
+    if sys.argv[3:] == ["--refusals"]:
+        return refusals(master_if, slaves_if)
+    sim = start_slaves(slaves_if)
     out: dict[str, object] = {}
     try:
         assert sim.stdout is not None

@@ -34,7 +34,8 @@ from dmcd.runtime.backends import (
 from dmcd.schema import Config
 from dmcd.sim import SimDriveConfig, SimulatedCart
 
-CART = Path(__file__).resolve().parents[1] / "config" / "cart.yaml"
+CART = Path(__file__).resolve().parents[1] / "config" / "cart-can.yaml"  # the CAN cart
+ETHERCAT_CART = CART.parent / "cart.yaml"  # the seed's cart: EPOS3 70/10 on EtherCAT
 T = 1e-3
 MASTER_BEAT = 0x700 + 127
 
@@ -54,7 +55,7 @@ def test_full_torque_acceleration_is_the_spec_cart_s() -> None:
     assert (500.0 - preload) / 13.0 == pytest.approx(36.5, abs=0.05)
 
 
-def test_cart_yaml_dead_master_distance_is_within_a_few_millimetres() -> None:
+def test_cart_can_yaml_dead_master_distance_is_within_a_few_millimetres() -> None:
     """The README's figures: heartbeat every 2 ms, consumer 10 ms: 1.92 mm from rest,
     2.32 mm from move.vmax; the old 500 ms was 4.8 m."""
     config = cart()
@@ -90,6 +91,31 @@ def test_the_safety_module_prints_the_figures(capsys: pytest.CaptureFixture[str]
     assert "dead master, from rest: 1.92 mm, 0.385 m/s" in out
     assert "master heartbeat every 2 ms, drives' consumer time 10 ms" in out
     assert "455.6 µs per 1000 µs cycle" in out
+
+
+def test_the_ethercat_cart_waits_for_its_sm_watchdog_instead(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """cart.yaml on EtherCAT: the slaves' SM watchdog (heartbeat_timeout_ms, 10 ms) is
+    the wait: the same distance as the CAN cart's consumer time; a stall is noticed
+    beyond the watchdog less one period (a process-data frame every period, no
+    heartbeat); no CAN bus time."""
+    from dmcd.drives.safety import main
+
+    config = load_yaml(Config, ETHERCAT_CART)
+    assert config.drives.bus == "ethercat" and config.drives.heartbeat_timeout_ms == 10
+    rest = dead_master(config)
+    assert round(rest.distance_m * 1e3, 2) == 1.92
+    assert rest.tolerated_stall_s == pytest.approx(0.009)
+    assert main([str(ETHERCAT_CART)]) == 0
+    out = capsys.readouterr().out
+    assert (
+        "EtherCAT: the slaves' SM watchdog 10 ms (drives.heartbeat_timeout_ms), a "
+        "process-data frame every 1 ms: a master stall up to 9 ms goes unnoticed" in out
+    )
+    assert "dead master, from rest: 1.92 mm, 0.385 m/s" in out
+    assert "bus: EtherCAT, one process-data frame per cycle (no CAN bus time)" in out
+    assert "heartbeat" not in out.replace("heartbeat_timeout_ms", "")
 
 
 def test_the_simulated_cart_covers_no_more_than_the_figure_while_the_drives_wait() -> None:
@@ -164,13 +190,14 @@ def test_limits_and_polarity_are_checked_naming_the_field(override: str, message
     assert message in str(failed.value)
 
 
-def test_cart_yaml_names_the_motor_data_to_fill_in() -> None:
-    text = CART.read_text()
+@pytest.mark.parametrize("path", [ETHERCAT_CART, CART], ids=["cart.yaml", "cart-can.yaml"])
+def test_cart_yaml_names_the_motor_data_to_fill_in(path: Path) -> None:
+    text = path.read_text()
     assert "YOUR MOTORS' DATA" in text and "placeholders, not facts" in text
     for key in ("rated_torque_nm", "torque_constant_nm_per_a", "current_limit_a",
                 "torque_max_nm", "polarity"):  # fmt: skip
         assert f"  {key}:" in text
-    d = cart().drives
+    d = load_yaml(Config, path).drives
     assert d.torque_max_nm <= d.current_limit_a * d.torque_constant_nm_per_a
 
 

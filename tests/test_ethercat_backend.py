@@ -312,6 +312,25 @@ def test_against_the_simulated_slaves(veth: VethNs) -> None:  # noqa: F811 - the
     assert out["after_kill"]["wrong_wkc"] == out["after_kill"]["cycles"]
 
 
+def test_against_the_simulated_slaves_a_wrong_identity_or_rated_torque_is_refused(
+    veth: VethNs,  # noqa: F811 - the fixture
+) -> None:
+    """SOEM's real set-up against the simulated slaves (their motor data: 0.2 N·m): the
+    SII identity against drives.product_code pinned to another product, then the
+    slaves' own rated torque 0x2076 against drives.rated_torque_nm 0.25 N·m."""
+    out = _netns_master(veth, "--refusals")
+    assert out["identity"] == (
+        "EtherCAT slave 1 ('EPOS3 70/10', SII): identity check: vendor id 0x000000FB, "
+        "product code 0x64400000 found; expected vendor id 0x000000FB, product code "
+        "0x64400001 (drives.profile epos3-ethercat: maxon EPOS3 70/10 EtherCAT (CoE), the "
+        "seed's cart)"
+    )
+    assert out["rated_torque"].startswith(
+        "EtherCAT slave 1: rated torque 0x2076:0 reads 200000 µN·m = 0.2 N·m (drives.profile "
+        "epos3-ethercat), drives.rated_torque_nm is 0.25 N·m"
+    )
+
+
 def test_no_answer_or_a_stale_al_state_is_a_bus_fault_not_a_new_set_up() -> None:
     master, bus, pair = _pair()
     for s in master.slaves:

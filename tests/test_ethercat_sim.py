@@ -260,3 +260,41 @@ def test_malformed_frames_are_dropped_not_answered(chain: EthercatCart) -> None:
     frame += struct.pack("<BBHHHH", BRD, 7, 0, 0, 2, 0) + bytes(4)
     back = chain.process_frame(frame, 0)
     assert back is not None and back[6] == 0x03 and back[-2:] == b"\x02\x00"
+
+
+def test_the_dictionary_has_the_real_epos3s_motor_data_and_not_cia402s_generic_objects() -> None:
+    """As the epos3-ethercat profile has it from a real EPOS3's dictionary ([XDC]):
+    0x2076 rated torque read-only = 0x6410:1 × 0x6410:6 / 1000 (µN·m), from the drive
+    configuration's motor data at power-on; no 0x6072, 0x6076 or 0x607E (abort
+    0x06020000 both ways); the simulated torque scale and limit follow the motor data."""
+    from dmcd.sim import SimDriveConfig
+    from dmcd.sim.ethercat.coe import SdoAbort
+
+    motor = SimDriveConfig(rated_torque_nm=0.2, torque_constant_nm_per_a=0.025)
+    c = EthercatCart(CartParams(noise_std_counts=0.0), 0.0, 0.001, motor)
+    try:
+        objects, drive = c.slaves[0].objects, c.slaves[0].drive
+        u32 = lambda i, s: struct.unpack("<I", objects.upload(i, s))[0]  # noqa: E731
+        assert struct.unpack("<H", objects.upload(0x6410, 1))[0] == 8000  # 0.2 N·m / Kt
+        assert u32(0x6410, 6) == 25_000 and u32(0x2076, 0) == 200_000
+        for index in (0x6072, 0x6076, 0x607E):
+            with pytest.raises(SdoAbort) as abort:
+                objects.upload(index, 0)
+            assert abort.value.code == 0x06020000
+            with pytest.raises(SdoAbort) as abort:
+                objects.download(index, 0, b"\0\0")
+            assert abort.value.code == 0x06020000
+        with pytest.raises(SdoAbort) as abort:
+            objects.download(0x2076, 0, struct.pack("<I", 250_000))
+        assert abort.value.code == 0x06010002  # read-only
+        assert u32(0x2076, 0) == 200_000
+        # the XDC's own motor data give its own 0x2076 (0x000192B0)
+        objects.download(0x6410, 1, struct.pack("<H", 7580))
+        objects.download(0x6410, 6, struct.pack("<I", 13_600))
+        assert u32(0x2076, 0) == 103_088 == 0x000192B0
+        assert drive.nm_per_permille == pytest.approx(0.103e-3)  # the drive's ‰, in mN·m
+        # no 0x6072: the output current limit bounds the torque (20 A × 13.6 mN·m/A)
+        objects.download(0x6410, 2, struct.pack("<H", 10_000))
+        assert drive.max_permille == 10_000 * 13_600 // (103 * 1000)
+    finally:
+        c.close()

@@ -561,6 +561,7 @@ def test_a_real_cart_starts_not_homed_and_moves_after_set_position(tmp_path: Pat
 def test_the_shipped_cart_config_starts_not_homed() -> None:
     from dmcd.config import load_yaml
 
-    cart = Path(__file__).resolve().parents[1] / "config" / "cart.yaml"
-    assert load_yaml(Config, cart).daemon.homed_at_start is False
+    for name in ("cart.yaml", "cart-can.yaml"):  # the EtherCAT cart and the CAN one
+        cart = Path(__file__).resolve().parents[1] / "config" / name
+        assert load_yaml(Config, cart).daemon.homed_at_start is False, name
     assert Config().daemon.homed_at_start is True  # the embedded simulator knows

@@ -501,7 +501,7 @@ def test_two_pairs_fit_1khz_at_1mbit_three_do_not() -> None:
     assert bus_time_s(6, 1_000_000, 1e-3) == pytest.approx(1439.55e-6)
     assert bus_time_s(6, 1_000_000, 1e-3) > 1e-3
     assert pairs_that_fit(1_000_000, 1e-3) == 2
-    # the master's heartbeat every 2 ms (config/cart.yaml) costs 32.5 bits: only one pair fits
+    # the master's heartbeat every 2 ms (config/cart-can.yaml) costs 32.5 bits: only one pair fits
     assert bus_time_s(4, 1_000_000, 1e-3, master_heartbeat_ms=2) == pytest.approx(1010.1e-6)
     assert pairs_that_fit(1_000_000, 1e-3, master_heartbeat_ms=2) == 1
     assert pairs_that_fit(500_000, 1e-3) == 0 and pairs_that_fit(500_000, 2e-3) == 2

@@ -295,11 +295,35 @@ def test_config_sim_yaml_spells_out_the_defaults() -> None:
     assert load_yaml(Config, path) == Config()
 
 
-def test_config_cart_yaml_is_the_real_cart_on_socketcan() -> None:
+def test_config_cart_yaml_is_the_seeds_cart_on_ethercat() -> None:
     from dmcd.drives.epos3 import DriveSetupError
     from dmcd.runtime.backends import open_backend
 
     path = Path(__file__).resolve().parent.parent / "config" / "cart.yaml"
+    cart = load_yaml(Config, path)
+    assert (cart.drives.bus, cart.drives.profile) == ("ethercat", "epos3-ethercat")
+    assert cart.drives.channel == "enp2s0"  # a typical NIC name; the file says to set yours
+    assert cart.daemon.socket_path == "/run/dmcd/dmcd.sock"
+    assert cart.controller == Config().controller  # the simulated cart's gains to start
+    # never the file's NIC: on the cart's PC it is the chain, and this would set up and
+    # enable the real drives. A name no machine has (at most 15 characters, IFNAMSIZ):
+    # opening it fails, naming it, before any frame could go out
+    nowhere = apply_overrides(cart, ["drives.channel=dmcd-noif0"])
+    with pytest.raises(
+        DriveSetupError, match=r"drives.channel 'dmcd-noif0': cannot open the interface for "
+        r"EtherCAT"
+    ):  # fmt: skip
+        open_backend(nowhere, 0.0)
+    with pytest.raises(ConfigError, match=r"dmcd simulate needs the simulated cart: drives.bus "
+                       r"ethercat is for dmcd run"):  # fmt: skip
+        simulate(cart, 0.1, 0.05)
+
+
+def test_config_cart_can_yaml_is_a_cart_on_socketcan() -> None:
+    from dmcd.drives.epos3 import DriveSetupError
+    from dmcd.runtime.backends import open_backend
+
+    path = Path(__file__).resolve().parent.parent / "config" / "cart-can.yaml"
     cart = load_yaml(Config, path)
     assert cart.drives.bus == "socketcan" and cart.drives.channel == "can0"
     assert cart.daemon.socket_path == "/run/dmcd/dmcd.sock"

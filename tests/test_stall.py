@@ -360,9 +360,11 @@ def test_the_overrun_fault_comes_at_exactly_the_default_threshold(tmp_path: Path
 def test_the_real_cart_keeps_the_strict_overrun_limit() -> None:
     from dmcd.config import load_yaml
 
-    cart = load_yaml(Config, Path(__file__).resolve().parent.parent / "config" / "cart.yaml")
-    assert (cart.supervisor.overrun_skipped, cart.supervisor.overrun_window_cycles) == (100, 1000)
-    assert math.isfinite(cart.period_s)
+    for name in ("cart.yaml", "cart-can.yaml"):  # the EtherCAT cart and the CAN one
+        cart = load_yaml(Config, Path(__file__).resolve().parent.parent / "config" / name)
+        skipped = cart.supervisor.overrun_skipped, cart.supervisor.overrun_window_cycles
+        assert skipped == (100, 1000), name
+        assert math.isfinite(cart.period_s)
 
 
 # -- drives on a clock of their own: where in the cycle the master stalls ------------------
