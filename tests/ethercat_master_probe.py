@@ -26,7 +26,14 @@ from dmcd.schema import Config
 def start_slaves(slaves_if: str, *sets: str) -> subprocess.Popen[str]:
     argv = [sys.executable, "-m", "dmcd.cli", "sim-drives", "--bus", "ethercat",
             "--channel", slaves_if, *(a for s in sets for a in ("--set", s))]  # fmt: skip
-    return subprocess.Popen(argv, stdout=subprocess.PIPE, text=True, env=dict(os.environ))
+    sim = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True, env=dict(os.environ))
+    assert sim.stdout is not None
+    line = sim.stdout.readline()  # the slaves answer from their "ready" on
+    if not line.startswith('{"event": "ready"'):
+        sim.kill()
+        sim.wait(10)
+        raise AssertionError(f"dmcd sim-drives did not start: {line!r}")
+    return sim
 
 
 def refusals(master_if: str, slaves_if: str) -> int:
@@ -39,9 +46,6 @@ def refusals(master_if: str, slaves_if: str) -> int:
     sim = start_slaves(slaves_if, "drives.rated_torque_nm=0.2")
     out: dict[str, object] = {}
     try:
-        assert sim.stdout is not None
-        ready = json.loads(sim.stdout.readline())
-        assert ready["event"] == "ready", ready
         base = Config()
         for key, product_code in (("identity", 0x64400001), ("rated_torque", 0)):
             drives = dataclasses.replace(base.drives, bus="ethercat", channel=master_if,
@@ -65,9 +69,6 @@ def main() -> int:
     sim = start_slaves(slaves_if)
     out: dict[str, object] = {}
     try:
-        assert sim.stdout is not None
-        ready = json.loads(sim.stdout.readline())
-        assert ready["event"] == "ready", ready
         base = Config()
         config = dataclasses.replace(base, drives=dataclasses.replace(
             base.drives, bus="ethercat", channel=master_if, rx_timeout_s=0.05))  # fmt: skip

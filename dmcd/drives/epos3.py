@@ -24,6 +24,10 @@ above all for the protection objects, whose loss would only show the day the mas
 dies. A mismatch raises ``DriveSetupError`` naming the node, the object (index:sub and
 its EDS name), the value written and the value read.
 
+The SDO access (``ObjectAccess``), the identity and rated-torque checks and the
+profile's polarity, mode and torque steps (``configure_torque``) are shared with the
+EtherCAT set-up over CoE (``dmcd.drives.ethercat_backend.configure_slave``).
+
 In the cycle only the precompiled ``struct`` codecs below touch the frames.
 """
 

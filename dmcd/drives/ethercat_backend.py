@@ -842,7 +842,7 @@ def open_chain(
     except (ConnectionError, OSError) as exc:
         raise DriveSetupError(
             f"drives.channel {ifname!r}: cannot open the interface for EtherCAT: {exc} "
-            "(it must exist and be up; root)"
+            "(it must exist and be up; root, or CAP_NET_RAW and CAP_NET_ADMIN)"
         ) from exc
     try:
         say(f"EtherCAT {ifname}: config_init")
