@@ -179,3 +179,30 @@ supervisor:
   quickstop_amax: 0.2
   quickstop_jmax: 2.0
   quickstop_smax: 50.0
+
+# the test motion of `dmcd identify` (docs/identify.md): torques per motor (N·m), forces
+# at the cart (N); the whole motion stays in travel_m centred on the start
+identify:
+  travel_m: 0.1
+  preload_nm:                  # opposed preload levels: the gap at zero, the stiffness
+  - 0.01
+  - 0.02
+  - 0.04
+  - 0.06
+  - 0.08
+  - 0.1
+  ramp_s: 0.05
+  hold_s: 0.15
+  average_s: 0.05
+  contact_nm: 0.0005           # closes the gaps before a breakaway ramp
+  ramp_n_per_s: 5.0            # the breakaway ramp of the total force
+  breakaway_max_n: 40.0
+  breakaway_counts: 3
+  settle_s: 0.3
+  probe_fraction: 0.3          # the gap phase's force, of the static friction found
+  speeds_m_s:                  # cruise speeds of the velocity runs, each way
+  - 0.01
+  - 0.04
+  - 0.025
+  cruise_s: 0.3
+  transition_s: 0.06

@@ -376,6 +376,66 @@ class SupervisorConfig:
 
 
 @dataclass(frozen=True)
+class IdentifyConfig:
+    """The test motion of ``dmcd identify`` (docs/identify.md), SI; torques are per motor
+    at the motor (N·m), forces at the cart (N).
+
+    ``travel_m``: the window, centred on the start, that the whole motion stays in (it
+    must lie inside the daemon's soft limits). ``preload_nm``: the opposed torques the
+    backlash phase squeezes the cart with (≥ 2 levels: the gap is the fit at zero
+    preload, the contact stiffness its slope). ``contact_nm``: what closes the gaps before
+    a breakaway ramp. ``probe_fraction``: the swinging motor's force in the gap phase as a
+    fraction of the static friction found (the cart must stay stuck). ``speeds_m_s``: the
+    cruise speeds of the velocity runs, in order (≥ 2, each way; the moving mass comes
+    from the changes between them).
+    """
+
+    travel_m: float = 0.1
+    preload_nm: tuple[float, ...] = (0.01, 0.02, 0.04, 0.06, 0.08, 0.1)
+    ramp_s: float = 0.05  # between two torque levels of the backlash phase
+    hold_s: float = 0.15  # each preload level held this long ...
+    average_s: float = 0.05  # ... its last part averaged
+    contact_nm: float = 0.0005
+    ramp_n_per_s: float = 5.0  # the breakaway ramp of the total force
+    breakaway_max_n: float = 40.0  # no breakaway below this: refused as a stuck cart
+    breakaway_counts: int = 3  # motion beyond the gear deflection that counts as breakaway
+    settle_s: float = 0.3  # a motor swung across its gap comes to rest in this
+    probe_fraction: float = 0.3
+    speeds_m_s: tuple[float, ...] = (0.01, 0.04, 0.025)
+    cruise_s: float = 0.3
+    transition_s: float = 0.06  # from one cruise speed to the next (raised cosine)
+
+    def __post_init__(self) -> None:
+        for name, unit in (
+            ("travel_m", "m"), ("ramp_s", "s"), ("hold_s", "s"), ("average_s", "s"),
+            ("contact_nm", "N·m"), ("ramp_n_per_s", "N/s"), ("breakaway_max_n", "N"),
+            ("settle_s", "s"), ("cruise_s", "s"), ("transition_s", "s"),
+        ):  # fmt: skip
+            _positive(name, getattr(self, name), unit)
+        if self.average_s > self.hold_s:
+            raise ConfigError(
+                f"average_s ({self.average_s} s) must not exceed hold_s ({self.hold_s} s)"
+            )
+        for name, unit in (("preload_nm", "N·m"), ("speeds_m_s", "m/s")):
+            values = getattr(self, name)
+            if not (isinstance(values, tuple) and len(values) >= 2):
+                raise ConfigError(f"{name} must list at least 2 values in {unit}, got {values!r}")
+            for i, value in enumerate(values):
+                _positive(f"{name}[{i}]", value, unit)
+            if len(set(values)) != len(values):
+                raise ConfigError(f"{name} must list different values, got {values!r}")
+        c = self.breakaway_counts
+        if not (isinstance(c, int) and not isinstance(c, bool) and 1 <= c <= 1000):
+            raise ConfigError(f"breakaway_counts must be an integer in 1..1000, got {c!r}")
+        f = self.probe_fraction
+        if not (isinstance(f, int | float) and 0.0 < f < 0.5):
+            raise ConfigError(
+                f"probe_fraction must be in (0, 0.5) (both motors push one way at twice it: "
+                f"the cart must stay stuck), got {f!r}"
+            )
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration; ``period_s`` is the control period."""
 
@@ -389,6 +449,7 @@ class Config:
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
+    identify: IdentifyConfig = field(default_factory=IdentifyConfig)
 
     def __post_init__(self) -> None:
         p = self.period_s
