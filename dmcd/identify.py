@@ -46,6 +46,8 @@ PHASE_TITLES = {
     "gaps": "each motor's gap and rotor: swings against the other motor",
     "velocity": "Coulomb and viscous friction, moving mass: runs at cruise speeds",
 }
+VELOCITY_WINDOW_S = 0.015
+"""Half the span of positions a velocity is fitted to."""
 CLOSING_SPEED_M_S = 0.005
 """How fast a motor closes its gap under the contact torque with active damping."""
 REFERENCE_MASS_NOTE = "controller.feedforward.mass_kg"
@@ -141,28 +143,7 @@ def line_fit(xs: list[float], ys: list[float]) -> tuple[float, float]:
 def quadratic_fit(ts: list[float], ys: list[float]) -> float:
     """Least squares ``y = c0 + c1·t + c2·t²``: the second derivative 2·c2."""
     t0 = ts[0]
-    s = [0.0] * 5
-    r = [0.0] * 3
-    for t, y in zip(ts, ys, strict=True):
-        u = t - t0
-        p = 1.0
-        for i in range(5):
-            s[i] += p
-            if i < 3:
-                r[i] += p * y
-            p *= u
-    # normal equations [[s0 s1 s2] [s1 s2 s3] [s2 s3 s4]]·c = r, by Cramer's rule for c2
-    a = ((s[0], s[1], s[2]), (s[1], s[2], s[3]), (s[2], s[3], s[4]))
-
-    def det(m: tuple[tuple[float, ...], ...]) -> float:
-        return (
-            m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
-            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
-            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
-        )
-
-    c2 = det(tuple((row[0], row[1], rr) for row, rr in zip(a, r, strict=True))) / det(a)
-    return 2.0 * c2
+    return 2.0 * polyfit2([t - t0 for t in ts], ys)[2]
 
 
 class SpeedProfile:
@@ -590,54 +571,85 @@ class Experiment:
         ts = self.record.t_s
         return bisect.bisect_left(ts, t0 - 1e-9), bisect.bisect_left(ts, t1 - 1e-9)
 
-    def _friction_and_mass(self, cruises: list[tuple[float, float, float]]) -> None:
-        c = self.cfg
+    def _velocity_at(self, t: float) -> tuple[float, float]:
+        """The cart's position (m) and velocity (m/s) at ``t``: a quadratic fitted to the
+        motors' mean over ±``VELOCITY_WINDOW_S`` (unbiased under a steady acceleration)."""
         rec = self.record
+        lo, hi = self._window(t - VELOCITY_WINDOW_S, t + VELOCITY_WINDOW_S)
+        ts = [rec.t_s[k] - t for k in range(lo, hi)]
+        xs = [0.5 * (rec.ya_m[k] + rec.yb_m[k]) for k in range(lo, hi)]
+        c0, c1, _ = polyfit2(ts, xs)
+        return c0, c1
+
+    def _friction_and_mass(self, cruises: list[tuple[float, float, float]]) -> None:
+        """One least squares over windows [t1, t2] inside and between the cruises:
+        ∫F dt = Mt·(v2 − v1) + Fc·sgn(v)·(t2 − t1) + b·(x2 − x1), for (Mt, Fc, b)."""
+        c = self.cfg
         skip = min(0.1, 0.4 * c.cruise_s)  # the controller settles after a transition
-        fits: list[tuple[float, float, float, float, float]] = []  # t0, t1, v, x(t0), F
-        for t0, t1, _v in cruises:
-            lo, hi = self._window(t0 + skip, t1)
-            ts = rec.t_s[lo:hi]
-            xs = [0.5 * (rec.ya_m[k] + rec.yb_m[k]) for k in range(lo, hi)]
-            x_at, v = line_fit([t - t0 for t in ts], xs)
-            force = sum(self.acting_force_n(k) for k in range(lo, hi)) / (hi - lo)
-            fits.append((t0, t1, v, x_at, force))
-        speeds = [abs(f[2]) for f in fits]
-        forces = [abs(f[4]) for f in fits]
-        fc, b = line_fit(speeds, forces)
-        est = self.estimates
-        est.coulomb_n, est.viscous_ns_per_m = fc, b
-        for sign in (1.0, -1.0):
-            side = [f for f in fits if f[2] * sign > 0]
-            a, _ = line_fit([abs(f[2]) for f in side], [abs(f[4]) for f in side])
-            if sign > 0:
-                est.coulomb_forward_n = a
-            else:
-                est.coulomb_backward_n = a
-        self.fits.cruise = [(f[2], f[4]) for f in fits]
-        self.fits.friction_line = (fc, b)
-        # between two cruises one way: Mt·(v2 − v1) = ∫F dt − Fc·sgn·Δt − b·Δx
-        num = den = 0.0
-        for (t0a, t1a, va, xa, _), (t0b, _t1b, vb, xb, _) in itertools.pairwise(fits):
-            if va * vb <= 0.0 or t0b - t1a > 2.0 * c.transition_s:
-                continue  # a stop between: static friction, not a line in v
-            t_from, t_to = t1a, t0b + skip
-            lo, hi = self._window(t_from, t_to)
+        margin = min(2.0 * VELOCITY_WINDOW_S, 0.2 * c.cruise_s)
+        # (t_a, t_b, v) per cruise: the part of it the windows start and end in
+        spans = [(t0 + skip, t1 - margin, v) for t0, t1, v in cruises]
+        windows: list[tuple[float, float, float]] = []  # t1, t2, sign
+        for t_a, t_b, v in spans:
+            windows.append((t_a, t_b, math.copysign(1.0, v)))
+        for (_, t_b, va), (t_a, _, vb) in itertools.pairwise(spans):
+            if va * vb > 0.0:  # one way: no stop between (static friction is no line in v)
+                windows.append((t_b, t_a, math.copysign(1.0, va)))
+        rows: list[tuple[float, float, float, float, float]] = []  # dv, s·dt, dx, J, dt
+        for t1, t2, sgn in windows:
+            x1, v1 = self._velocity_at(t1)
+            x2, v2 = self._velocity_at(t2)
+            lo, hi = self._window(t1, t2)
             impulse = sum(self.acting_force_n(k) for k in range(lo, hi)) * self.period_s
-            x_from = xa + va * (t_from - t0a)
-            x_to = xb + vb * (t_to - t0b)
-            sgn = 1.0 if va > 0 else -1.0
-            friction = sgn * fc * (t_to - t_from) + b * (x_to - x_from)
-            dp = impulse - friction
-            dv = vb - va
-            self.fits.mass.append((dv, dp))
-            num += dv * dp
-            den += dv * dv
-        est.moving_mass_kg = num / den if den > 0.0 else math.nan
+            dt = (hi - lo) * self.period_s
+            rows.append((v2 - v1, sgn * dt, x2 - x1, impulse, dt))
+        mt, fc, b = lstsq3([(r[0], r[1], r[2]) for r in rows], [r[3] for r in rows])
+        est = self.estimates
+        est.moving_mass_kg, est.coulomb_n, est.viscous_ns_per_m = mt, fc, b
+        for sgn in (1.0, -1.0):  # each way: Coulomb with the mass and viscous of the fit
+            side = [r for r in rows if r[1] * sgn > 0.0]
+            rest = sum(sgn * (r[3] - mt * r[0] - b * r[2]) for r in side)
+            value = rest / sum(r[4] for r in side)
+            if sgn > 0:
+                est.coulomb_forward_n = value
+            else:
+                est.coulomb_backward_n = value
+        for t_a, t_b, v in spans:
+            lo, hi = self._window(t_a, t_b)
+            force = sum(self.acting_force_n(k) for k in range(lo, hi)) / (hi - lo)
+            self.fits.cruise.append((v, force))
+        self.fits.friction_line = (fc, b)
+        self.fits.mass = [(r[0], r[3] - r[1] * fc - b * r[2]) for r in rows]
         self._say(
             f"  Coulomb {fc:.3f} N, viscous {b:.3f} N·s/m, moving mass "
             f"{est.moving_mass_kg:.3f} kg (cart {est.cart_mass_kg:.3f} kg + rotors)"
         )
+
+
+def polyfit2(ts: list[float], ys: list[float]) -> tuple[float, float, float]:
+    """Least squares ``y = c0 + c1·t + c2·t²``: (c0, c1, c2)."""
+    cols = [(1.0, t, t * t) for t in ts]
+    return lstsq3(cols, ys)
+
+
+def lstsq3(cols: list[tuple[float, float, float]], ys: list[float]) -> tuple[float, float, float]:
+    """Least squares for three unknowns: the normal equations by Cramer's rule."""
+    a = [[sum(r[i] * r[j] for r in cols) for j in range(3)] for i in range(3)]
+    rhs = [sum(r[i] * y for r, y in zip(cols, ys, strict=True)) for i in range(3)]
+
+    def det(m: list[list[float]]) -> float:
+        return (
+            m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+        )
+
+    d = det(a)
+    out = []
+    for j in range(3):
+        m = [[rhs[i] if col == j else a[i][col] for col in range(3)] for i in range(3)]
+        out.append(det(m) / d)
+    return out[0], out[1], out[2]
 
 
 # -- the results ----------------------------------------------------------------------------
@@ -741,7 +753,8 @@ def fragment_yaml(est: Estimates, config: Config, header: list[str]) -> str:
         f"# suggested: the model from the estimates; force gains × {ratio:.4f} (moving mass "
         f"over {REFERENCE_MASS_NOTE} = {config.controller.feedforward.mass_kg:g} kg)"
     )
-    body = yaml.safe_dump(_nest(suggested(est, config)), sort_keys=False,
+    shown = {path: float(f"{value:.6g}") for path, value in suggested(est, config).items()}
+    body = yaml.safe_dump(_nest(shown), sort_keys=False,
                           default_flow_style=False)  # fmt: skip
     return "\n".join(lines) + "\n" + body
 

@@ -171,7 +171,16 @@ def add_sim(commands: Any) -> None:
     add_sim_parser(commands)
 
 
-COMMANDS: tuple[Callable[[Any], None], ...] = (add_plan_parser, add_simulate, add_run, add_sim)
+def add_identify(commands: Any) -> None:
+    """Register ``dmcd identify`` (a test motion on the cart, its plant values)."""
+    from dmcd.cli.identify import add_identify_parser
+
+    add_identify_parser(commands)
+
+
+COMMANDS: tuple[Callable[[Any], None], ...] = (
+    add_plan_parser, add_simulate, add_run, add_sim, add_identify
+)  # fmt: skip
 """One registration function per subcommand (``bench`` comes later)."""
 
 
