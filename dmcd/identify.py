@@ -555,13 +555,21 @@ class Experiment:
         out = SpeedProfile(x_start, speeds, c.cruise_s, c.transition_s)
         back = SpeedProfile(out.end_m, [-v for v in speeds], c.cruise_s, c.transition_s)
         cruises: list[tuple[float, float, float]] = []
+        ferror = self.config.supervisor.ferror_m
         for profile in (out, back):
             t0 = self.t_s + self.period_s  # the reference starts with the next cycle
             loop.follow(profile, t0, profile.duration, profile.end_m)
             cruises += [(t0 + a, t0 + b, v) for a, b, v in profile.cruises]
             for _ in range(self._cycles(profile.duration + c.settle_s)):
                 ca, cb = self.counts
-                yield loop.step(self.t_s, ca, cb)
+                torques = loop.step(self.t_s, ca, cb)
+                if abs(loop.x_ref - loop.x_cart) > ferror:  # the supervisor's limit
+                    raise IdentifyError(
+                        f"aborted in phase velocity: following error "
+                        f"{(loop.x_ref - loop.x_cart) * 1e3:+.3f} mm beyond "
+                        f"supervisor.ferror_m = {ferror:g} m"
+                    )
+                yield torques
         self._friction_and_mass(cruises)
 
     def _window(self, t0: float, t1: float) -> tuple[int, int]:
