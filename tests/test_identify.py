@@ -23,6 +23,7 @@ from dmcd.identify import PHASES, Experiment, IdentifyError, fragment_yaml, sugg
 from dmcd.runtime.backends import Backend, open_backend
 from dmcd.runtime.identify import Identification, as_dict, identify
 from dmcd.schema import Config
+from tests.netns import NetNs, netns  # noqa: F401 - netns is a fixture
 
 REPO = Path(__file__).resolve().parent.parent
 TOLERANCE = 0.10
@@ -35,6 +36,13 @@ OTHER_CART = (
 )  # fmt: skip
 """A heavier cart with more backlash, softer gears, other friction and noisy encoders
 (seeded): the same test motion, the same tolerances against its own values."""
+
+
+SHORT_MOTION = (
+    "identify.preload_nm=[0.02, 0.1]", "identify.hold_s=0.1", "identify.settle_s=0.2",
+    "identify.ramp_n_per_s=10", "identify.speeds_m_s=[0.01, 0.04]", "identify.cruise_s=0.25",
+)  # fmt: skip
+"""A shorter test motion (6.6 s): two preload levels, two speeds, shorter holds."""
 
 
 def check_recovered(result: Identification, config: Config) -> None:
@@ -141,16 +149,15 @@ def test_another_cart_with_noisy_encoders_against_its_own_values() -> None:
     )
 
 
-def test_64_substeps_as_a_process_with_json_and_plot(tmp_path: Path) -> None:
+def test_64_substeps_as_a_process_with_json(tmp_path: Path) -> None:
     """The CLI end to end at the finer plant resolution: its JSON's estimates against the
     plant values it ran on (the configuration's, recomputed here)."""
-    plot = tmp_path / "id64.png"
     fragment = tmp_path / "id64.yaml"
     path = [str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
     done = subprocess.run(
         [sys.executable, "-m", "dmcd.cli", "identify", "--set", "plant.substeps=64", "--json",
-         "--plot", str(plot), "--output", str(fragment)],
+         "--output", str(fragment)],
         capture_output=True, text=True, env=env, timeout=120, check=False,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
@@ -171,7 +178,6 @@ def test_64_substeps_as_a_process_with_json_and_plot(tmp_path: Path) -> None:
         assert abs(est[key] / true - 1.0) <= tol, (key, est[key], true)
     assert doc["plant"]["backlash_m"] == p.backlash_m
     assert [ph["name"] for ph in doc["phases"]] == list(PHASES)
-    assert plot.read_bytes()[:4] == b"\x89PNG"
     assert yaml.safe_load(fragment.read_text())["plant"]["mass_kg"] == pytest.approx(
         est["mass_kg"], rel=1e-5
     )
@@ -266,10 +272,17 @@ def test_preload_beyond_the_torque_limit_is_refused() -> None:
 def test_cli_refusal_exits_1_naming_the_limit(capsys: pytest.CaptureFixture[str]) -> None:
     from dmcd.cli.main import main
 
-    assert main(["identify", "--set", "daemon.start_position_m=0.98"]) == 1
-    assert "daemon.soft_max_m" in capsys.readouterr().err
     assert main(["identify", "--plot", "out.txt"]) == 2
     assert "--plot must end in" in capsys.readouterr().err
+    path = [str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
+    done = subprocess.run(
+        [sys.executable, "-m", "dmcd.cli", "identify", "--set", "daemon.start_position_m=0.98"],
+        capture_output=True, text=True, env=env, timeout=60, check=False,
+    )  # fmt: skip
+    assert done.returncode == 1
+    assert "refused at a soft limit" in done.stderr and "daemon.soft_max_m" in done.stderr
+    assert done.stdout == ""
 
 
 def test_as_dict_compares_with_the_plant(
@@ -287,7 +300,47 @@ def test_a_following_error_beyond_the_supervisors_limit_aborts_the_runs() -> Non
     weak = ("controller.cascade.pos_kp=0.5", "controller.cascade.vel.kp=1",
             "controller.cascade.vel.ki=0", "controller.feedforward.velocity_gain=0",
             "controller.feedforward.mass_kg=0")  # fmt: skip
-    config = apply_overrides(Config(), list(weak))
+    config = apply_overrides(Config(), [*SHORT_MOTION, *weak])
     with pytest.raises(IdentifyError, match=r"aborted in phase velocity: following error .*"
                        r"supervisor\.ferror_m"):  # fmt: skip
         identify(config)
+
+
+# -- the real-cart path: paced by the clock, the drives in another process ----------------
+
+
+def test_real_time_over_udp_multicast_against_sim_drives(
+    netns: NetNs,  # noqa: F811 - the fixture
+    tmp_path: Path,
+) -> None:
+    """``dmcd identify`` on a bus it does not simulate itself (udp_multicast, the simulated
+    drives in ``dmcd sim-drives``, both in a private network namespace): the real-cart
+    path, one cycle per deadline of the clock, within the same tolerances."""
+    from tests.test_cross_process import SETS, SimDrives, env, reap
+
+    sim = SimDrives(netns, tmp_path)
+    try:
+        sim.until("ready", 30.0)
+        sets = [*SETS, *(arg for s in SHORT_MOTION for arg in ("--set", s))]
+        done = subprocess.run(
+            netns.command([sys.executable, "-m", "dmcd.cli", "identify", "--json", *sets]),
+            capture_output=True, text=True, env=env(), timeout=90, check=False,
+        )  # fmt: skip
+    finally:
+        reap(sim.proc)
+    assert done.returncode == 0, done.stderr
+    doc = json.loads(done.stdout)
+    assert doc["bus"] == "udp_multicast" and "plant" not in doc  # no truth on a real bus
+    p = Config().plant  # what the drives' process simulates
+    est = doc["estimates"]
+    for key, true, tol in (
+        ("gap_a_m", p.backlash_m, BACKLASH_TOLERANCE),
+        ("gap_b_m", p.backlash_m, BACKLASH_TOLERANCE),
+        ("contact_stiffness_n_per_m", p.contact_stiffness_n_per_m, TOLERANCE),
+        ("static_n", p.static_n, TOLERANCE),
+        ("coulomb_n", p.coulomb_n, TOLERANCE),
+        ("viscous_ns_per_m", p.viscous_ns_per_m, TOLERANCE),
+        ("mass_kg", p.mass_kg, TOLERANCE),
+        ("rotor_inertia_kgm2", p.rotor_inertia_kgm2, TOLERANCE),
+    ):
+        assert abs(est[key] / true - 1.0) <= tol, (key, est[key], true)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import sys
 from pathlib import Path
@@ -85,7 +86,13 @@ def run_identify(args: argparse.Namespace) -> int:
     )
     if not args.quiet:
         progress(f"on {where}, within ±{0.5 * config.identify.travel_m:g} m of the start")
-    result = identify(config, args.position, None if args.quiet else progress)
+    from dmcd import logs
+
+    logs.configure(logging.WARNING)  # the bus's warnings to stderr: stdout is the result
+    try:
+        result = identify(config, args.position, None if args.quiet else progress)
+    finally:
+        logs.flush(2.0)
     doc = as_dict(result, config)
     text = fragment_yaml(result.estimates, config, header(doc, where))
     if args.output is not None:

@@ -142,10 +142,17 @@ def _run(
     drives = backend.drives
     period = config.period_s
     pacer = None
-    if backend.cart is None and backend.sim is None:  # a real bus: the clock paces it
+    realtime = backend.cart is None and backend.sim is None
+    if realtime:  # a real bus: the clock paces it, with the daemon's real-time set-up
         from dmcd.drives.startup import Pacer
+        from dmcd.runtime import rt
         from dmcd.runtime.clock import clock_nanosleep_sleeper, relative_sleeper
 
+        d = config.daemon
+        report = rt.apply(d.fifo_priority or None, d.lock_memory, True)
+        for warning in report.warnings:
+            if progress is not None:
+                progress(f"real-time set-up: {warning}")
         sleeper = clock_nanosleep_sleeper() or relative_sleeper(time.monotonic_ns)
         pacer = Pacer(period, time.monotonic_ns, sleeper)
     experiment: Experiment | None = None
@@ -204,6 +211,13 @@ def _run(
             drives.disable()
         finally:
             raise
+    finally:
+        if realtime:
+            from dmcd.runtime import rt
+
+            rt.thaw_gc()
+            rt.reset_scheduler()
+            rt.unlock_memory()
     assert experiment is not None
     anomalies: dict[str, int] = {}
     if backend.bus is not None:
