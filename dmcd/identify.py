@@ -194,6 +194,19 @@ def run_travel_m(config: Config) -> float:
     return profile.end_m
 
 
+def longest_s(config: Config) -> float:
+    """The longest the test motion can take (s): every hold and ramp, each breakaway ramp
+    to ``identify.breakaway_max_n``, both velocity runs (a bound, not a forecast)."""
+    c = config.identify
+    backlash = 2.0 * (3.0 * c.ramp_s + c.settle_s + len(c.preload_nm) * (c.ramp_s + c.hold_s))
+    ramp_s = c.breakaway_max_n / c.ramp_n_per_s
+    breakaway = 2.0 * (2.0 * c.ramp_s + 2.0 * c.settle_s + c.average_s + ramp_s)
+    gaps = 2.0 * (c.ramp_s + 3.0 * c.settle_s)
+    profile = SpeedProfile(0.0, list(c.speeds_m_s), c.cruise_s, c.transition_s)
+    velocity = 2.0 * (profile.duration + c.settle_s)
+    return backlash + breakaway + gaps + velocity + c.ramp_s
+
+
 class Experiment:
     """The test motion's script and its record; ``step`` once per cycle.
 

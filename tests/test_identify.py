@@ -344,3 +344,20 @@ def test_real_time_over_udp_multicast_against_sim_drives(
         ("rotor_inertia_kgm2", p.rotor_inertia_kgm2, TOLERANCE),
     ):
         assert abs(est[key] / true - 1.0) <= tol, (key, est[key], true)
+
+
+@pytest.mark.parametrize(
+    ("setting", "message"),
+    [
+        ("identify.probe_fraction=0.6", r"probe_fraction must be in \(0, 0\.5\)"),
+        ("identify.speeds_m_s=[0.01]", r"speeds_m_s must list at least 2 values"),
+        ("identify.speeds_m_s=[0.01, 0.01]", r"speeds_m_s must list different values"),
+        ("identify.preload_nm=[0.01, -0.02]", r"preload_nm\[1\] must be a finite number > 0"),
+        ("identify.average_s=0.2", r"average_s \(0\.2 s\) must not exceed hold_s"),
+        ("identify.breakaway_counts=0", r"breakaway_counts must be an integer in 1\.\.1000"),
+        ("identify.travel_m=0", r"travel_m must be a finite number > 0 m"),
+    ],
+)
+def test_the_identify_section_names_what_it_rejects(setting: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        apply_overrides(Config(), [setting])

@@ -21,12 +21,17 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from dmcd.drives import cia402
-from dmcd.identify import Estimates, Experiment, Fits, IdentifyError, Progress, Record
+from dmcd.identify import (
+    Estimates,
+    Experiment,
+    Fits,
+    IdentifyError,
+    Progress,
+    Record,
+    longest_s,
+)
 from dmcd.runtime.backends import Backend, open_backend
 from dmcd.schema import Config
-
-MAX_CYCLES = 200_000
-"""A script that has not ended after this many cycles is a bug: aborted."""
 
 
 @dataclass
@@ -157,6 +162,7 @@ def _run(
         pacer = Pacer(period, time.monotonic_ns, sleeper)
     experiment: Experiment | None = None
     max_missed = config.drives.max_missed_feedback
+    max_cycles = round(1.5 * longest_s(config) / period) + 1000
     missed = 0
     last = (0.0, 0.0)
     k = 0
@@ -199,8 +205,9 @@ def _run(
                 last = out
                 drives.command(*out)
             k += 1
-            if k >= MAX_CYCLES:
-                raise IdentifyError(f"aborted: the test motion ran {MAX_CYCLES} cycles")
+            if k >= max_cycles:  # the script is finite: this is a bug, stopped safely
+                raise IdentifyError(f"aborted in phase {experiment.phase_name}: the test "
+                                    f"motion ran {k} cycles, longer than it can")  # fmt: skip
             if k % 1000 == 0:
                 backend.report()
             if between is not None:
