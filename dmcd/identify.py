@@ -602,10 +602,28 @@ class Experiment:
         c0, c1, _ = polyfit2(ts, xs)
         return c0, c1
 
+    def impulse_ns(self, lo: int, hi: int) -> float:
+        """∫F dt from row ``lo``'s time to row ``hi``'s (N·s). Rows are cycles with
+        feedback; where cycles between two rows had none (a missed TPDO, a stalled host)
+        the drives went on with the last torques commanded, so each row's torques act
+        from ``delay`` cycles after it until the next row's take over."""
+        rec = self.record
+        ts = rec.t_s
+        period = self.period_s
+        total = 0.0
+        for k in range(lo, hi):
+            span = ts[k + 1] - ts[k]
+            first = min(span, self.delay * period)
+            # the previous row's torques for the first ``delay`` cycles, then this row's
+            total += self.acting_force_n(k) * first
+            total += (rec.tau_a_nm[k] + rec.tau_b_nm[k]) * self.fpt * (span - first)
+        return total
+
     def _friction_and_mass(self, cruises: list[tuple[float, float, float]]) -> None:
         """One least squares over windows [t1, t2] inside and between the cruises:
         ∫F dt = Mt·(v2 − v1) + Fc·sgn(v)·(t2 − t1) + b·(x2 − x1), for (Mt, Fc, b)."""
         c = self.cfg
+        rec = self.record
         skip = min(0.1, 0.4 * c.cruise_s)  # the controller settles after a transition
         margin = min(2.0 * VELOCITY_WINDOW_S, 0.2 * c.cruise_s)
         # (t_a, t_b, v) per cruise: the part of it the windows start and end in
@@ -621,8 +639,8 @@ class Experiment:
             x1, v1 = self._velocity_at(t1)
             x2, v2 = self._velocity_at(t2)
             lo, hi = self._window(t1, t2)
-            impulse = sum(self.acting_force_n(k) for k in range(lo, hi)) * self.period_s
-            dt = (hi - lo) * self.period_s
+            impulse = self.impulse_ns(lo, hi)
+            dt = rec.t_s[hi] - rec.t_s[lo]
             rows.append((v2 - v1, sgn * dt, x2 - x1, impulse, dt))
         mt, fc, b = lstsq3([(r[0], r[1], r[2]) for r in rows], [r[3] for r in rows])
         est = self.estimates

@@ -7,6 +7,7 @@ written here: 10 % (5 % for each motor's backlash)."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import subprocess
@@ -137,9 +138,20 @@ def test_the_plot_draws_the_phases(
     assert path.stat().st_size > 20_000
 
 
-def test_another_cart_with_noisy_encoders_against_its_own_values() -> None:
+def test_another_cart_with_noisy_encoders_and_lost_tpdos_against_its_own_values() -> None:
+    """Also with a drive's TPDO lost twice in a row every 97 cycles (the cycle then has no
+    feedback: the last torques are repeated, and the impulses count them)."""
     config = apply_overrides(Config(), list(OTHER_CART))
-    result = identify(config)
+    backend = open_sim(config)
+
+    def between(b: Backend, k: int) -> None:
+        if k % 97 == 0:
+            assert b.sim is not None
+            b.sim.drives[k % 2].faults.drop_tpdos = 2
+
+    result = identify(config, backend=backend, between=between)
+    ts = result.record.t_s
+    assert sum(1 for a, b in itertools.pairwise(ts) if b - a > 1.5 * config.period_s) > 100
     check_recovered(result, config)
     ratio = result.estimates.moving_mass_kg / config.controller.feedforward.mass_kg
     assert ratio > 1.3  # heavier: the gains it suggests are higher

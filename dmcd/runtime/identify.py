@@ -147,6 +147,7 @@ def _run(
     drives = backend.drives
     period = config.period_s
     pacer = None
+    start_ns = 0
     realtime = backend.cart is None and backend.sim is None
     if realtime:  # a real bus: the clock paces it, with the daemon's real-time set-up
         from dmcd.drives.startup import Pacer
@@ -160,16 +161,19 @@ def _run(
                 progress(f"real-time set-up: {warning}")
         sleeper = clock_nanosleep_sleeper() or relative_sleeper(time.monotonic_ns)
         pacer = Pacer(period, time.monotonic_ns, sleeper)
+        start_ns = pacer.next_ns
     experiment: Experiment | None = None
     max_missed = config.drives.max_missed_feedback
     max_cycles = round(1.5 * longest_s(config) / period) + 1000
     missed = 0
     last = (0.0, 0.0)
-    k = 0
+    k = reported = 0
     try:
         while True:
             if pacer is not None:
                 pacer.wait()
+                # the deadline's own cycle: a passed deadline was skipped, not run late
+                k = (pacer.next_ns - start_ns) // pacer.period_ns - 1
             fb = drives.sync(k * period)
             if experiment is None:
                 if not fb.ok:  # the first feedback decides the coordinate: wait for it
@@ -208,7 +212,8 @@ def _run(
             if k >= max_cycles:  # the script is finite: this is a bug, stopped safely
                 raise IdentifyError(f"aborted in phase {experiment.phase_name}: the test "
                                     f"motion ran {k} cycles, longer than it can")  # fmt: skip
-            if k % 1000 == 0:
+            if k - reported >= 1000:  # the bus's anomalies, now and then, between cycles
+                reported = k
                 backend.report()
             if between is not None:
                 between(backend, k)
