@@ -25,13 +25,14 @@ in lockstep on the simulated drives and paced by the clock on a real bus
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import math
 from collections.abc import Callable, Generator
 from dataclasses import dataclass, field
 from typing import Any
 
-from dmcd.errors import DmcdError
+from dmcd.errors import ConfigError, DmcdError
 from dmcd.runtime.simulate import build_loop
 from dmcd.schema import Config
 
@@ -242,8 +243,6 @@ class Experiment:
 
     def _check(self) -> None:
         """Torque levels within the drives' limit (a level that would clip lies)."""
-        from dmcd.errors import ConfigError
-
         c = self.cfg
         top = self.torque_max_nm
         for i, level in enumerate(c.preload_nm):
@@ -587,8 +586,6 @@ class Experiment:
 
     def _window(self, t0: float, t1: float) -> tuple[int, int]:
         """Record indices of the cycles in [t0, t1)."""
-        import bisect
-
         ts = self.record.t_s
         return bisect.bisect_left(ts, t0 - 1e-9), bisect.bisect_left(ts, t1 - 1e-9)
 

@@ -161,7 +161,8 @@ def test_lists_are_replaced_not_merged() -> None:
         (
             "axes:\n  - {name: x, mvoe: {vmax: 1}}\n",
             "m.yaml: axes[0] (x): mvoe: unknown key; known keys here: name, move, controller, "
-            "split, observer, drives, plant, simulation, daemon, supervisor; did you mean move?",
+            "split, observer, drives, plant, simulation, daemon, supervisor, identify; did you "
+            "mean move?",
         ),
         (
             "axes:\n  - {name: x}\n  - {name: y, period_s: 0.002}\n",
@@ -202,7 +203,7 @@ def test_lists_are_replaced_not_merged() -> None:
         (
             "axis:\n  - {name: x}\n",
             "m.yaml: axis: unknown key; known keys here: period_s, move, controller, split, "
-            "observer, drives, plant, simulation, daemon, supervisor, machine, axes; "
+            "observer, drives, plant, simulation, daemon, supervisor, identify, machine, axes; "
             "did you mean axes?",
         ),
         (
