@@ -274,7 +274,11 @@ def test_the_dictionary_has_the_real_epos3s_motor_data_and_not_cia402s_generic_o
     c = EthercatCart(CartParams(noise_std_counts=0.0), 0.0, 0.001, motor)
     try:
         objects, drive = c.slaves[0].objects, c.slaves[0].drive
-        u32 = lambda i, s: struct.unpack("<I", objects.upload(i, s))[0]  # noqa: E731
+
+        def u32(index: int, sub: int) -> int:
+            value: int = struct.unpack("<I", objects.upload(index, sub))[0]
+            return value
+
         assert struct.unpack("<H", objects.upload(0x6410, 1))[0] == 8000  # 0.2 N·m / Kt
         assert u32(0x6410, 6) == 25_000 and u32(0x2076, 0) == 200_000
         for index in (0x6072, 0x6076, 0x607E):

@@ -249,7 +249,7 @@ def test_the_default_profile_follows_the_bus() -> None:
     assert DrivesConfig().profile == DEFAULT_PROFILE == "epos3-can"
     for bus in ("virtual", "direct", "socketcan", "udp_multicast"):
         channel = "239.74.163.2" if bus == "udp_multicast" else "can0"
-        assert DrivesConfig(bus=bus, channel=channel).profile == "epos3-can"  # type: ignore[arg-type]
+        assert DrivesConfig(bus=bus, channel=channel).profile == "epos3-can"
     assert DrivesConfig(bus="ethercat", channel="eth1").profile == "epos3-ethercat"
     moved = apply_overrides(Config(), ["drives.bus=ethercat", "drives.channel=eth1"])
     assert moved.drives.profile == "epos3-ethercat"
