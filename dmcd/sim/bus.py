@@ -10,12 +10,14 @@ that a log of a lockstep run reads in simulated time (a virtual bus keeps it wit
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import can
 import canopen
 
 from dmcd.errors import ConfigError
+from dmcd.sim.virtual import stamped_frame
 
 
 class SimClock:
@@ -62,6 +64,8 @@ class SimNetwork(canopen.Network):
     def __init__(self, bus: can.BusABC, clock: SimClock) -> None:
         super().__init__(bus)
         self._bus = bus
+        # a virtual bus of ours takes the frames made here without a copy
+        self._send: Callable[[can.Message], None] = getattr(bus, "send_owned", bus.send)
         self.clock = clock
         self.frames_sent = 0
         self.frames_lost = 0
@@ -80,13 +84,4 @@ class SimNetwork(canopen.Network):
             self.frames_lost += 1
             return
         self.frames_sent += 1
-        self._bus.send(
-            can.Message(
-                timestamp=self.clock.time_s,
-                arbitration_id=can_id,
-                is_extended_id=False,
-                is_remote_frame=remote,
-                data=data,
-                check=False,
-            )
-        )
+        self._send(stamped_frame(self.clock.time_s, can_id, data, remote))
