@@ -2,16 +2,22 @@
 
 from __future__ import annotations
 
+import copy
 import itertools
 import math
+import random
 import statistics
+from collections import Counter
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import dmcd.plant.cart
+import tests.plant_reference
 from dmcd.errors import ConfigError
-from dmcd.plant import Cart, CartParams
+from dmcd.plant import MAX_MODE_ITERATIONS, Cart, CartParams
+from tests.plant_reference import reference_step
 
 PERIOD_S = 1e-3
 DEFAULTS = CartParams()
@@ -484,3 +490,70 @@ def test_fine_substeps_match_an_independent_impact_reference(damping: float) -> 
         cart.step(0.0, 0.0, 1e-4)
     assert abs(cart.gaps_m()[1]) < DELTA_M
     assert (cart.v_m_s - cart.w_a_m_s) / 0.01 == pytest.approx(expected, rel=3e-3)
+
+
+# --- the optimised step against its plain form ----------------------------------------------
+
+
+def random_carts(seed: int, n: int) -> list[tuple[Cart, list[tuple[float, float, float]]]]:
+    """``n`` carts in random states (gaps within ±3δ, either side in contact or free, in
+    motion or at rest), each with a random sequence of torques (some beyond τ_max, some
+    held at zero) and periods, over several parameter sets."""
+    rng = random.Random(seed)
+    param_sets = [
+        DEFAULTS, FRICTIONLESS, LOSSLESS, CartParams(substeps=1), CartParams(substeps=4),
+        CartParams(motor_viscous_nms_per_rad=2e-4, backlash_m=1e-3),
+        CartParams(contact_stiffness_n_per_m=1e8, contact_damping_ns_per_m=5e3),
+        CartParams(noise_std_counts=0.7, seed=3),
+    ]  # fmt: skip
+    out = []
+    for i in range(n):
+        p = param_sets[i % len(param_sets)]
+        dl = p.half_backlash_m
+        cart = Cart(p, rng.uniform(-0.1, 0.1))
+        cart.v_m_s = rng.choice((0.0, rng.uniform(-0.3, 0.3), rng.uniform(-1e-3, 1e-3)))
+        cart.y_a_m = cart.x_m + rng.uniform(-3.0, 3.0) * dl
+        cart.y_b_m = cart.x_m + rng.choice((dl, -dl, rng.uniform(-3.0, 3.0) * dl))
+        cart.w_a_m_s = cart.v_m_s + rng.uniform(-0.2, 0.2)
+        cart.w_b_m_s = rng.choice((cart.v_m_s, rng.uniform(-0.5, 0.5)))
+        torques = [
+            (rng.choice((0.0, rng.uniform(-0.7, 0.7))), rng.uniform(-0.7, 0.7),
+             rng.choice((1e-3, 5e-4, 2e-3)))
+            for _ in range(25)
+        ]  # fmt: skip
+        out.append((cart, torques))
+    return out
+
+
+def exact(cart: Cart) -> str:
+    """Every float of the state, bit for bit (repr tells -0.0 from 0.0)."""
+    return repr((cart.state(), cart.encoder_counts(), cart.contact_forces_n(), cart.time_s))
+
+
+@pytest.mark.parametrize("max_iterations", [MAX_MODE_ITERATIONS, 2, 1])
+def test_the_step_is_its_plain_form_bit_for_bit(
+    max_iterations: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # fewer mode iterations allowed: the unconverged substeps are met too
+    monkeypatch.setattr(dmcd.plant.cart, "MAX_MODE_ITERATIONS", max_iterations)
+    monkeypatch.setattr(tests.plant_reference, "MAX_MODE_ITERATIONS", max_iterations)
+    modes: Counter[tuple[int, int]] = Counter()
+    unconverged = 0
+    for cart, torques in random_carts(seed=11, n=400):
+        twin = copy.copy(cart)  # slots copied: same params, same (fresh) noise generator
+        twin._rng = random.Random()
+        twin._rng.setstate(cart._rng.getstate())
+        assert exact(twin) == exact(cart)
+        for tau_a, tau_b, period in torques:
+            cart.step(tau_a, tau_b, period)
+            reference_step(twin, tau_a, tau_b, period, modes)
+            assert exact(cart) == exact(twin), (cart.params, tau_a, tau_b, period)
+            assert cart.unconverged_substeps == twin.unconverged_substeps
+        unconverged += cart.unconverged_substeps
+    if max_iterations < MAX_MODE_ITERATIONS:
+        assert unconverged > 0
+        return
+    # the cases were met: every mode, and flips out of each of them
+    assert {s for s, _ in modes} == {-2, -1, 0, 1, 2}
+    assert {s for s, n in modes if s != n} == {-2, -1, 0, 1, 2}, modes
+    assert unconverged == 0

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import random
+from typing import Any
 
 from dmcd.plant.params import CartParams
 
@@ -37,7 +38,7 @@ class Cart:
     """
 
     __slots__ = (
-        "_cpm", "_dl", "_fa", "_fb", "_na", "_nb", "_rng", "_scale_res",
+        "_consts", "_cpm", "_dl", "_fa", "_fb", "_na", "_nb", "_rng", "_scale_res",
         "params", "time_s", "unconverged_substeps",
         "v_m_s", "w_a_m_s", "w_b_m_s", "x_m", "y_a_m", "y_b_m",
     )  # fmt: skip
@@ -59,6 +60,7 @@ class Cart:
         self.time_s = 0.0
         self.unconverged_substeps = 0
         self._dl = params.half_backlash_m
+        self._consts: tuple[Any, ...] | None = None  # a step's constants (``_constants``)
         self._fa = 0.0
         self._fb = 0.0
         self._cpm = 1.0 / params.metres_per_count
@@ -91,32 +93,18 @@ class Cart:
         if not 0.0 < period_s < _INF:
             raise ValueError(f"period_s must be > 0 s and finite, got {period_s!r}")
 
-        n_sub = p.substeps
-        h = period_s / n_sub
-        nd = p.gear_ratio / p.pinion_radius_m
+        k_ = self._consts
+        if k_ is None or k_[0] != period_s or k_[1] is not p:
+            k_ = self._consts = _constants(p, period_s)
+        (_, _, n_sub, h, nd, m, k, c, fc, dfs, inv_vs, mm, big_d, r_free, s_free, r_con,
+         s_con, beta_con, h_con, h_touch, inv_h, c_h, hm, a_base, hf_rest) = k_  # fmt: skip
+        dl = self._dl
+        ndl = -dl
+        exp = math.exp
         pa = tau_a_nm * nd  # motor drive forces at the cart (N)
         pb = tau_b_nm * nd
-        m = p.rotor_inertia_kgm2 * nd * nd
-        big_m = p.mass_kg
-        k = p.contact_stiffness_n_per_m
-        c = p.contact_damping_ns_per_m
-        dl = self._dl
-        fc = p.coulomb_n
-        dfs = p.static_n - fc
-        inv_vs = 1.0 / p.stribeck_velocity_m_s
-        # Per-h constants of the elimination. mm carries the implicit motor viscous term.
-        mm = m + h * p.motor_viscous_nms_per_rad * nd * nd
-        big_d = k * h + c
-        mmd = mm + h * big_d
-        r_free, s_free = m / mm, h / mm  # free:    w' = r·w + s·P
-        r_con, s_con = m / mmd, h / mmd  # contact: w' = r·w + s·(P − K) + β·v'
-        beta_con = h * big_d / mmd
-        h_con = big_d * (1.0 - beta_con)
-        h_touch = mm / h  # touching: F' = G − (mm/h)·v'
-        inv_h = 1.0 / h
-        c_h = c * inv_h
-        hm = h / big_m  # cart equation scaled by 1/M so a free cart keeps v exactly
-        a_base = 1.0 + hm * p.viscous_ns_per_m
+        spa = s_free * pa  # the free motors' drive term, the same every substep
+        spb = s_free * pb
 
         x = self.x_m
         v = self.v_m_s
@@ -126,42 +114,58 @@ class Cart:
         wb = self.w_b_m_s
         fa = fb = 0.0
         unconverged = 0
+        # The float operations are those of the reference form (tests/plant_reference.py)
+        # in the same order; only the mode tests are inlined and ordered by frequency
+        # (contact ±1, then free, then touching), g − (±1)·δ written g ∓ δ (exact).
         for _ in range(n_sub):
             ga = ya - x
             gb = yb - x
             gp = ga + h * (wa - v)
-            sa = 1 if gp > dl else (-1 if gp < -dl else 0)
+            sa = 1 if gp > dl else (-1 if gp < ndl else 0)
             gp = gb + h * (wb - v)
-            sb = 1 if gp > dl else (-1 if gp < -dl else 0)
+            sb = 1 if gp > dl else (-1 if gp < ndl else 0)
             # Coulomb + Stribeck magnitude at the old velocity, times h/M.
-            hf = hm * (fc + dfs * math.exp(-((v * inv_vs) ** 2)) if v != 0.0 else fc + dfs)
-            for _it in range(MAX_MODE_ITERATIONS):
+            hf = hm * (fc + dfs * exp(-((v * inv_vs) ** 2))) if v != 0.0 else hf_rest
+            tries = MAX_MODE_ITERATIONS
+            while True:
                 # Motor a: w_a' = al_a + be_a·v', F_a' = gg_a − hh_a·v'.
-                if sa == 0:
-                    al_a = r_free * wa + s_free * pa
-                    be_a = gg_a = hh_a = 0.0
-                elif sa == 1 or sa == -1:
-                    kk = k * (ga - sa * dl)
+                if sa == 1:
+                    kk = k * (ga - dl)
                     al_a = r_con * wa + s_con * (pa - kk)
                     be_a = beta_con
                     gg_a = kk + big_d * al_a
                     hh_a = h_con
+                elif sa == -1:
+                    kk = k * (ga + dl)
+                    al_a = r_con * wa + s_con * (pa - kk)
+                    be_a = beta_con
+                    gg_a = kk + big_d * al_a
+                    hh_a = h_con
+                elif sa == 0:
+                    al_a = r_free * wa + spa
+                    be_a = gg_a = hh_a = 0.0
                 else:  # touching at g' = ±δ
-                    al_a = ((dl if sa > 0 else -dl) - ga) * inv_h
+                    al_a = ((dl if sa > 0 else ndl) - ga) * inv_h
                     be_a = 1.0
                     gg_a = pa - (mm * al_a - m * wa) * inv_h
                     hh_a = h_touch
-                if sb == 0:
-                    al_b = r_free * wb + s_free * pb
-                    be_b = gg_b = hh_b = 0.0
-                elif sb == 1 or sb == -1:
-                    kk = k * (gb - sb * dl)
+                if sb == 1:
+                    kk = k * (gb - dl)
                     al_b = r_con * wb + s_con * (pb - kk)
                     be_b = beta_con
                     gg_b = kk + big_d * al_b
                     hh_b = h_con
+                elif sb == -1:
+                    kk = k * (gb + dl)
+                    al_b = r_con * wb + s_con * (pb - kk)
+                    be_b = beta_con
+                    gg_b = kk + big_d * al_b
+                    hh_b = h_con
+                elif sb == 0:
+                    al_b = r_free * wb + spb
+                    be_b = gg_b = hh_b = 0.0
                 else:
-                    al_b = ((dl if sb > 0 else -dl) - gb) * inv_h
+                    al_b = ((dl if sb > 0 else ndl) - gb) * inv_h
                     be_b = 1.0
                     gg_b = pb - (mm * al_b - m * wb) * inv_h
                     hh_b = h_touch
@@ -176,14 +180,70 @@ class Cart:
                 wbn = al_b + be_b * vn
                 fa = gg_a - hh_a * vn
                 fb = gg_b - hh_b * vn
-                na = _next_mode(sa, ga, ga + h * (wan - vn), wan - vn, fa, k, c, c_h, dl)
-                nb = _next_mode(sb, gb, gb + h * (wbn - vn), wbn - vn, fb, k, c, c_h, dl)
+                # The mode each solution asks for (itself when consistent): modes 0 free,
+                # ±1 in contact on the ± side, ±2 touching (new gap exactly ±δ).
+                if sa == 1:
+                    if fa < 0.0:
+                        na = 0
+                    elif ga + h * (wan - vn) < dl:  # the damper's jump holds it at δ
+                        na = 2 if ga < dl else 0
+                    else:
+                        na = 1
+                elif sa == -1:
+                    if fa > 0.0:
+                        na = 0
+                    elif ga + h * (wan - vn) > ndl:
+                        na = -2 if ga > ndl else 0
+                    else:
+                        na = -1
+                elif sa == 0:  # wrong if the new gap is beyond δ and the spring–damper pushes
+                    dw = wan - vn
+                    gn = ga + h * dw
+                    if gn > dl:
+                        na = 1 if k * (gn - dl) + c * dw > 0.0 else 0
+                    elif gn < ndl:
+                        na = -1 if k * (gn + dl) + c * dw < 0.0 else 0
+                    else:
+                        na = 0
+                elif sa == 2:
+                    na = 0 if fa < 0.0 else (1 if fa > c_h * (dl - ga) else 2)
+                else:
+                    na = 0 if fa > 0.0 else (-1 if fa < c_h * (ndl - ga) else -2)
+                if sb == 1:
+                    if fb < 0.0:
+                        nb = 0
+                    elif gb + h * (wbn - vn) < dl:
+                        nb = 2 if gb < dl else 0
+                    else:
+                        nb = 1
+                elif sb == -1:
+                    if fb > 0.0:
+                        nb = 0
+                    elif gb + h * (wbn - vn) > ndl:
+                        nb = -2 if gb > ndl else 0
+                    else:
+                        nb = -1
+                elif sb == 0:
+                    dw = wbn - vn
+                    gn = gb + h * dw
+                    if gn > dl:
+                        nb = 1 if k * (gn - dl) + c * dw > 0.0 else 0
+                    elif gn < ndl:
+                        nb = -1 if k * (gn + dl) + c * dw < 0.0 else 0
+                    else:
+                        nb = 0
+                elif sb == 2:
+                    nb = 0 if fb < 0.0 else (1 if fb > c_h * (dl - gb) else 2)
+                else:
+                    nb = 0 if fb > 0.0 else (-1 if fb < c_h * (ndl - gb) else -2)
                 if na == sa and nb == sb:
+                    break
+                tries -= 1
+                if not tries:  # the last solution is kept
+                    unconverged += 1
                     break
                 sa = na
                 sb = nb
-            else:
-                unconverged += 1
             x += h * vn
             v = vn
             ya += h * wan
@@ -251,46 +311,30 @@ class Cart:
         )
 
 
-def _next_mode(
-    s: int,
-    g: float,
-    g_new: float,
-    dw: float,
-    f: float,
-    k: float,
-    c: float,
-    c_h: float,
-    dl: float,
-) -> int:
-    """The contact mode the solution asks for: ``s`` itself when consistent.
-
-    Modes: 0 free, ±1 in contact on the ± side, ±2 touching (new gap exactly ±δ). ``g``,
-    ``g_new`` are the old and new gaps (m), ``dw`` = w' − v' (m/s), ``f`` the force (N).
-    """
-    if s == 0:
-        # Free is wrong if the new gap is beyond δ and the spring–damper would push.
-        if g_new > dl:
-            return 1 if k * (g_new - dl) + c * dw > 0.0 else 0
-        if g_new < -dl:
-            return -1 if k * (g_new + dl) + c * dw < 0.0 else 0
-        return 0
-    if s == 1:
-        if f < 0.0:
-            return 0
-        if g_new < dl:  # came from inside: the damper's jump holds it at δ; else it left
-            return 2 if g < dl else 0
-        return 1
-    if s == -1:
-        if f > 0.0:
-            return 0
-        if g_new > -dl:
-            return -2 if g > -dl else 0
-        return -1
-    if s == 2:
-        if f < 0.0:
-            return 0
-        return 1 if f > c_h * (dl - g) else 2
-    # s == -2
-    if f > 0.0:
-        return 0
-    return -1 if f < c_h * (-dl - g) else -2
+def _constants(p: CartParams, period_s: float) -> tuple[Any, ...]:
+    """What a step of ``period_s`` needs of ``p`` that its torques do not change (the
+    elimination's per-h constants; ``mm`` carries the implicit motor viscous term):
+    computed once per period and parameters, by the same float operations."""
+    n_sub = p.substeps
+    h = period_s / n_sub
+    nd = p.gear_ratio / p.pinion_radius_m
+    m = p.rotor_inertia_kgm2 * nd * nd
+    k = p.contact_stiffness_n_per_m
+    c = p.contact_damping_ns_per_m
+    fc = p.coulomb_n
+    dfs = p.static_n - fc
+    mm = m + h * p.motor_viscous_nms_per_rad * nd * nd
+    big_d = k * h + c
+    mmd = mm + h * big_d
+    beta_con = h * big_d / mmd
+    inv_h = 1.0 / h
+    hm = h / p.mass_kg  # cart equation scaled by 1/M so a free cart keeps v exactly
+    return (
+        period_s, p, n_sub, h, nd, m, k, c, fc, dfs, 1.0 / p.stribeck_velocity_m_s, mm,
+        big_d,
+        m / mm, h / mm,  # free:    w' = r·w + s·P
+        m / mmd, h / mmd, beta_con, big_d * (1.0 - beta_con),  # contact: w' = r·w + s·(P−K) + β·v'
+        mm / h,  # touching: F' = G − (mm/h)·v'
+        inv_h, c * inv_h, hm, 1.0 + hm * p.viscous_ns_per_m,
+        hm * (fc + dfs),  # the friction magnitude at rest, times h/M
+    )  # fmt: skip
