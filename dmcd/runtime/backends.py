@@ -36,6 +36,7 @@ from dmcd.plant import Cart
 from dmcd.runtime.clock import clock_nanosleep_sleeper, relative_sleeper
 from dmcd.schema import Config
 from dmcd.sim import SimDriveConfig, SimulatedCart
+from dmcd.sim.channel import SimulatedChannel
 from dmcd.sim.virtual import open_virtual
 
 
@@ -594,24 +595,27 @@ def _open_can_bus(
                     f"{getattr(b, field_name)})"
                 )
     sims: list[SimulatedCart] = []
+    channel_sim: SimulatedChannel | None = None  # the simulated pairs' one bus end
     raw: can.BusABC
     if kind == "virtual":
         # no trailing digits: python-can's log writers read those as a channel number
         unique = f"dmcd-sim-{uuid.uuid4().hex}-{channel}-virtual"
         raw = open_virtual(unique)
         stack.callback(raw.shutdown)
+        sim_bus = open_virtual(unique)
+        stack.callback(sim_bus.shutdown)
+        channel_sim = SimulatedChannel(sim_bus)
+        stack.callback(channel_sim.close)
         for axis in members:
             d = axis.config.drives
-            sim_bus = open_virtual(unique)
-            stack.callback(sim_bus.shutdown)
             sim = SimulatedCart(
                 sim_bus, axis.config.plant, axis.config.daemon.start_position_m, period_s,
                 tuple(d.node_ids),  # type: ignore[arg-type]
                 SimDriveConfig(rated_torque_nm=d.rated_torque_nm, profile=d.profile,
                                torque_constant_nm_per_a=d.torque_constant_nm_per_a),
                 mirrored=(d.polarity[0] == "reversed", d.polarity[1] == "reversed"),
+                channel=channel_sim,
             )  # fmt: skip
-            stack.callback(sim.close)
             sims.append(sim)
     elif kind == "udp_multicast":
         from dmcd.runtime.multicast import MulticastRefused, open_multicast_bus
@@ -630,25 +634,17 @@ def _open_can_bus(
                 f"set {channel} up type can bitrate 1000000)"
             ) from exc
         stack.callback(raw.shutdown)
-    for i, axis in enumerate(members):
-        configure_nodes(raw, setups(axis.config), sims[i] if sims else None, listener, progress)
-
-    def pump() -> None:
-        for s in sims:
-            s.pump()
-
-    def between() -> None:
-        for s in sims:
-            s.between_cycles()
+    for axis in members:
+        configure_nodes(raw, setups(axis.config), channel_sim, listener, progress)
 
     d = first.drives
     canbus = CanBus(
         raw, period_s, d.master_node_id, d.master_heartbeat_ms / 1000.0,
-        pump=pump if sims else None, listener=listener,
+        pump=None if channel_sim is None else channel_sim.pump, listener=listener,
         rx_timeout_s=0.0 if sims else max(a.config.drives.rx_timeout_s for a in members),
-        between=between if sims else None, name=name,
+        between=None if channel_sim is None else channel_sim.between_cycles, name=name,
     )  # fmt: skip
-    for i, axis in enumerate(members):
+    for axis in members:
         cfg = axis.config
         ad = cfg.drives
         pair = CanopenDrives(
@@ -657,7 +653,7 @@ def _open_can_bus(
             drive_heartbeat_timeout_s=heartbeat_timeout_s(cfg),
             follow_grace_cycles=ad.max_missed_feedback,
         )  # fmt: skip
-        pair.setup = PairSetup(setups(cfg), sims[i] if sims else None)
+        pair.setup = PairSetup(setups(cfg), channel_sim)
     for sim in sims:
         # the drives' clock is the master's cycle time: a stalled master finds every
         # cart where it rolled meanwhile

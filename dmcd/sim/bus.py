@@ -70,6 +70,9 @@ class SimNetwork(canopen.Network):
         self.frames_sent = 0
         self.frames_lost = 0
         self.bus_off = False
+        # each frame sent is passed here first (the other pairs behind one bus end:
+        # ``dmcd.sim.channel``)
+        self.sent: Callable[[can.Message], None] | None = None
         # canopen's LSS master listens for LSS responses; a slave simulation has no use
         # for it, and a frame on that COB-ID should count as unknown.
         self.unsubscribe(self.lss.LSS_RX_COBID)
@@ -84,4 +87,15 @@ class SimNetwork(canopen.Network):
             self.frames_lost += 1
             return
         self.frames_sent += 1
-        self._send(stamped_frame(self.clock.time_s, can_id, data, remote))
+        msg = stamped_frame(self.clock.time_s, can_id, data, remote)
+        sent = self.sent
+        if sent is not None:
+            sent(msg)
+        self._send(msg)
+
+    def send_frame(self, msg: can.Message) -> None:
+        """Send ``msg`` as it is (an error frame: sent while the bus is off too)."""
+        sent = self.sent
+        if sent is not None:
+            sent(msg)
+        self._bus.send(msg)

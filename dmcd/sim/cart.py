@@ -58,6 +58,7 @@ import can
 from dmcd.errors import ConfigError
 from dmcd.plant import Cart, CartParams
 from dmcd.sim.bus import SimClock, SimNetwork
+from dmcd.sim.channel import SimulatedChannel
 from dmcd.sim.config import NMT_OPERATIONAL, NMT_PRE_OPERATIONAL, SimDriveConfig
 from dmcd.sim.epos3 import SimulatedEpos3
 
@@ -118,6 +119,7 @@ class SimulatedCart:
         config: SimDriveConfig = SimDriveConfig(),  # noqa: B008 - frozen, shared safely
         time_source: TimeSource | None = None,
         mirrored: tuple[bool, bool] = (False, False),
+        channel: SimulatedChannel | None = None,
     ) -> None:
         if (len(node_ids) != 2 or node_ids[0] == node_ids[1]
                 or not all(type(n) is int and 1 <= n <= 127 for n in node_ids)):  # fmt: skip
@@ -126,6 +128,9 @@ class SimulatedCart:
         self.cart = Cart(params, x0_m)
         self.clock = SimClock(period_s)
         self.network = SimNetwork(bus, self.clock)
+        self.channel = channel  # the pairs behind the same bus end, if any
+        if channel is not None:
+            channel.join(self)  # before the drives boot: the others see their boot-ups
         self.frames_received = 0
         self.unknown_frames = 0
         self.foreign_frames = 0  # for another node (another pair, the master's heartbeat)
@@ -227,15 +232,19 @@ class SimulatedCart:
             self.ignored_frames += 1
             return
         cob = msg.arbitration_id
-        network = self.network
-        if cob not in network.subscribers:
+        callbacks = self.network.subscribers.get(cob)
+        if callbacks is None:
             if cob & 0x7F not in self._node_ids and cob >> 7 in _NODE_FUNCTIONS and cob & 0x7F:
                 self.foreign_frames += 1  # another node's traffic on a shared bus
             else:
                 self.unknown_frames += 1
             return
         try:
-            network.notify(cob, msg.data, msg.timestamp)
+            # canopen's Network.notify without its NodeScanner (a master's node search)
+            data = msg.data
+            timestamp = msg.timestamp
+            for callback in callbacks:
+                callback(cob, data, timestamp)
         except Exception:  # a frame must never stop the simulation; count and log it
             self.handler_errors += 1
             logger.exception("simulated drives: handler failed on COB-ID 0x%03X", cob)
@@ -291,7 +300,7 @@ class SimulatedCart:
             timestamp=self.clock.time_s, arbitration_id=can_id, is_extended_id=False,
             is_error_frame=True, data=bytes(data),
         )  # fmt: skip
-        self.bus.send(msg)
+        self.network.send_frame(msg)
         return msg
 
     @property
@@ -400,14 +409,20 @@ class SimulatedCart:
 
     def between_cycles(self) -> int:
         """The master is about to send its next SYNC (lockstep): what is waiting is
-        processed, and late TPDOs that are due go out first (``release_late_tpdos``)."""
+        processed, and late TPDOs that are due go out first (``release_late_tpdos``).
+        On a channel: the channel's (every pair on it)."""
+        if self.channel is not None:
+            return self.channel.between_cycles()
         n = self.pump()
         for drive in self.drives:
             drive.release_late_tpdos()
         return n
 
     def pump(self) -> int:
-        """Process every frame waiting on the bus, in this thread; returns how many."""
+        """Process every frame waiting on the bus, in this thread; returns how many. On a
+        channel: the channel's (every pair on it)."""
+        if self.channel is not None:
+            return self.channel.pump()
         if self._thread is not None:
             raise RuntimeError("pump() while the background pump runs: call stop_thread()")
         recv = self.bus.recv
@@ -421,7 +436,11 @@ class SimulatedCart:
             n += 1
 
     def start_thread(self) -> None:
-        """Pump in a background thread (for a blocking master, e.g. canopen's SDO client)."""
+        """Pump in a background thread (for a blocking master, e.g. canopen's SDO client).
+        On a channel: the channel's (every pair on it)."""
+        if self.channel is not None:
+            self.channel.start_thread()
+            return
         if self._thread is not None:
             raise RuntimeError("the background pump is already running")
         self._stop.clear()
@@ -441,7 +460,11 @@ class SimulatedCart:
                 self._dispatch(msg)
 
     def stop_thread(self) -> None:
-        """Stop the background pump (within about ``THREAD_POLL_S``); no-op if not running."""
+        """Stop the background pump (within about ``THREAD_POLL_S``); no-op if not running.
+        On a channel: the channel's."""
+        if self.channel is not None:
+            self.channel.stop_thread()
+            return
         thread = self._thread
         if thread is None:
             return

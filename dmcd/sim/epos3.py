@@ -185,16 +185,18 @@ class SimulatedEpos3:
         supervise heartbeats and the quick stop, send the due TPDOs and the heartbeat."""
         now = self.clock.time_ns
         faults = self.faults
-        if not faults.freeze_encoder:
-            self.latch_encoder(counts)
+        if not faults.freeze_encoder:  # latch_encoder(counts), inlined (every SYNC)
+            raw = self._motor_sign * counts + faults.encoder_offset_counts
+            self._encoder_raw = raw
+            c = self._polarity_sign * (raw - self._encoder_home)
+            self.position_counts = ((c + 0x80000000) & 0xFFFFFFFF) - 0x80000000
         if faults.not_following is not self._not_following:
             self._not_following = faults.not_following
             self.refresh_statusword()
             self.update_torque()
         self.speed_m_s = speed_m_s
-        self.velocity_rpm = _clamp(
-            round(self._sign * speed_m_s * self._rpm_per_m_s), _I32_MIN, _I32_MAX
-        )
+        rpm = round(self._sign * speed_m_s * self._rpm_per_m_s)
+        self.velocity_rpm = _I32_MIN if rpm < _I32_MIN else (_I32_MAX if rpm > _I32_MAX else rpm)
         for watch in self.watches:
             if watch.armed and now - watch.last_ns > watch.timeout_ns:
                 self._heartbeat_lost(watch)
@@ -228,8 +230,7 @@ class SimulatedEpos3:
             data = rx.pending
             if data is not None:
                 rx.pending = None
-                for setter, value in zip(rx.setters, rx.codec.unpack(data), strict=True):
-                    setter(value)
+                rx.apply(data)
                 applied = True
         if applied:
             self.update_torque()
@@ -257,7 +258,7 @@ class SimulatedEpos3:
                 if tx.count < tx.every:
                     continue
                 tx.count = 0
-            payload = tx.codec.pack(*[get() for get in tx.getters])
+            payload = tx.read()
             if not tx.every and payload == tx.last:
                 continue  # acyclic synchronous: only when it changed
             tx.last = payload
@@ -281,8 +282,7 @@ class SimulatedEpos3:
         if rx.synchronous:
             rx.pending = bytes(data)
         else:
-            for setter, value in zip(rx.setters, rx.codec.unpack(data), strict=True):
-                setter(value)
+            rx.apply(data)
             self.update_torque()
 
     def on_heartbeat(self, cob_id: int, data: bytes | bytearray, timestamp: float) -> None:
@@ -358,7 +358,9 @@ class SimulatedEpos3:
         state = self.state
         if state == State.FAULT and self.fault_reset_blocked and cw & 0x80 and not last & 0x80:
             return  # after a heartbeat loss, fault reset waits for NMT reset communication
-        new = drive_transition(state, cw, last, quick_stop_done=self._quick_stop_done())
+        # the quick stop's end matters in QUICK_STOP_ACTIVE only (and costs a call)
+        done = self._quick_stop_done() if state is State.QUICK_STOP_ACTIVE else True
+        new = drive_transition(state, cw, last, quick_stop_done=done)
         if new != state:
             self.set_state(new)
             if state == State.FAULT:

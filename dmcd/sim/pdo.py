@@ -120,7 +120,8 @@ def cob_of(cob_value: int) -> int | None:
 
 @dataclass(slots=True, eq=False)
 class TxPdo:
-    """One valid synchronous TPDO: its codec, the live value getters and SYNC divider."""
+    """One valid synchronous TPDO: its codec, the live value getters and SYNC divider;
+    ``read()`` packs the getters' values (called in order), as ``codec.pack(*values)``."""
 
     cob_id: int
     codec: struct.Struct
@@ -128,14 +129,83 @@ class TxPdo:
     every: int  # 1..240: sent every n-th SYNC; 0: acyclic, sent on SYNC when it changed
     count: int = 0
     last: bytes = b""
+    read: Callable[[], bytes] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.read = _reader(self.codec, self.getters)
 
 
 @dataclass(slots=True, eq=False)
 class RxPdo:
-    """One valid RPDO: its codec, the setters of the mapped objects, and its pending data."""
+    """One valid RPDO: its codec, the setters of the mapped objects, and its pending data;
+    ``apply(data)`` unpacks it and calls each setter with its value, in order."""
 
     cob_id: int
     codec: struct.Struct
     setters: tuple[Callable[[int], None], ...]
     synchronous: bool  # type 0..240: applied at the next SYNC; 254/255: at once
     pending: bytes | None = field(default=None)
+    apply: Callable[[bytes | bytearray], None] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.apply = _applier(self.codec, self.setters)
+
+
+# The SYNC path packs and unpacks every PDO every cycle: one closure per mapping length
+# (the usual one to four objects) instead of a list and a zip per frame.
+
+
+def _reader(codec: struct.Struct, getters: tuple[Callable[[], int], ...]) -> Callable[[], bytes]:
+    pack = codec.pack
+    if len(getters) == 1:
+        (g0,) = getters
+        return lambda: pack(g0())
+    if len(getters) == 2:
+        g0, g1 = getters
+        return lambda: pack(g0(), g1())
+    if len(getters) == 3:
+        g0, g1, g2 = getters
+        return lambda: pack(g0(), g1(), g2())
+    if len(getters) == 4:
+        g0, g1, g2, g3 = getters
+        return lambda: pack(g0(), g1(), g2(), g3())
+    return lambda: pack(*[get() for get in getters])
+
+
+def _applier(
+    codec: struct.Struct, setters: tuple[Callable[[int], None], ...]
+) -> Callable[[bytes | bytearray], None]:
+    unpack = codec.unpack
+    if len(setters) == 1:
+        (s0,) = setters
+
+        def apply1(data: bytes | bytearray) -> None:
+            (v0,) = unpack(data)
+            s0(v0)
+
+        return apply1
+    if len(setters) == 2:
+        s0, s1 = setters
+
+        def apply2(data: bytes | bytearray) -> None:
+            v0, v1 = unpack(data)
+            s0(v0)
+            s1(v1)
+
+        return apply2
+    if len(setters) == 3:
+        s0, s1, s2 = setters
+
+        def apply3(data: bytes | bytearray) -> None:
+            v0, v1, v2 = unpack(data)
+            s0(v0)
+            s1(v1)
+            s2(v2)
+
+        return apply3
+
+    def apply(data: bytes | bytearray) -> None:
+        for setter, value in zip(setters, unpack(data), strict=True):
+            setter(value)
+
+    return apply

@@ -146,6 +146,33 @@ class LeanVirtualBus(VirtualBus):
                 q.not_full.notify()
         return msg
 
+    def drain(self, into: list[Message], timeout: float = 0.0) -> int:
+        """Every frame waiting, appended to ``into`` in arrival order (``recv(0)`` until
+        None, in one step; first up to ``timeout`` s for one to come if none waits);
+        returns how many."""
+        if self._filters is not None:  # python-can's recv, which filters
+            n = 0
+            msg = self.recv(timeout)
+            while msg is not None:
+                into.append(msg)
+                n += 1
+                msg = self.recv(0.0)
+            return n
+        if not self._open:
+            raise CanOperationError("Cannot operate on a closed bus")
+        q = self.queue
+        with q.mutex:
+            waiting = q.queue
+            if not waiting and timeout > 0.0:
+                q.not_empty.wait(timeout)  # releases the lock while it waits
+            n = len(waiting)
+            if n:
+                into.extend(waiting)
+                waiting.clear()
+                if q.maxsize > 0:
+                    q.not_full.notify_all()
+        return n
+
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
         """A poll (timeout 0) takes the frame under the queue's own lock, without
         ``Queue.get``'s timed wait; a timeout waits as python-can does."""
