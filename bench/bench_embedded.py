@@ -15,12 +15,20 @@ Every timed run starts a move of every axis (each by its own limits). GC as in t
 frozen after start-up, disabled inside a run, collected between runs. Percentiles are over
 every timed cycle of every run (µs); the per-run p50s are in the JSON.
 
+``--daemon N``: instead, ``N`` runs of the real daemon, ``dmcd run --config
+config/sim-3axis.yaml`` (a subprocess of this checkout, on a socket in a temporary
+directory, at 1 kHz in real time): a synchronised move of every axis (x 0.01, y 0.04,
+z −0.03 m: 2.6 s), ``wait settled``, then ``status``: per run its ``cycle`` figures
+(``compute_p50_ns``, ``compute_p99_ns``, ``skipped``, ...) and whether the supervisor
+latched anything (a fault on any axis).
+
 ``--fingerprint``: instead, the md5 of every cart's state after each of 1500 lockstep
 cycles of the 3-axis machine with a move of every axis (and of each axis's telemetry
 rows): the same digest before and after a change means the same floats, bit for bit.
 
     python bench/bench_embedded.py [--axes 1,3] [--modes hot,sleep] [--runs 10]
                                    [--cycles 1000] [--sleep-ms 0.5] [--json]
+    python bench/bench_embedded.py --daemon 5 [--json]
     python bench/bench_embedded.py --fingerprint
 """
 
@@ -30,9 +38,14 @@ import argparse
 import gc
 import hashlib
 import json
+import os
 import platform
+import signal
+import socket
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -169,6 +182,54 @@ def fingerprint() -> str:
     return digest.hexdigest()
 
 
+def daemon_run(root: Path) -> dict[str, Any]:
+    """One run of the real daemon (see the module docstring): its status after the move."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "dmcd.sock"
+        env = {**os.environ, "PYTHONPATH": str(root), "PYTHONUNBUFFERED": "1"}
+        with (Path(tmp) / "stderr").open("wb") as err:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "dmcd.cli", "run", "--socket", str(path),
+                 "--config", str(CONFIG_3AXIS), "--set", f"daemon.state_dir={tmp}/state"],
+                stdout=subprocess.DEVNULL, stderr=err, env=env, cwd=root,
+            )  # fmt: skip
+        try:
+            deadline = time.monotonic() + 60.0
+            while not path.exists():
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError((Path(tmp) / "stderr").read_text()[-2000:])
+                time.sleep(0.05)
+            with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+                sock.settimeout(60.0)
+                sock.connect(str(path))
+                rpc = sock.makefile("rwb")
+                calls = iter(range(1, 1_000_000))
+
+                def call(method: str, **params: Any) -> dict[str, Any]:
+                    n = next(calls)
+                    rpc.write(json.dumps({"jsonrpc": "2.0", "id": n, "method": method,
+                                          "params": params}).encode() + b"\n")  # fmt: skip
+                    rpc.flush()
+                    while True:
+                        doc: dict[str, Any] = json.loads(rpc.readline())
+                        if doc.get("id") == n:
+                            return doc
+
+                call("move", positions={"x": 0.01, "y": 0.04, "z": -0.03})
+                settled = call("wait", until="settled", timeout=30)
+                status: dict[str, Any] = call("status")["result"]
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=10)
+    faults = {n: a.get("fault") for n, a in status["axes"].items() if a.get("fault")}
+    return {"cycle": status["cycle"], "settled": "result" in settled, "faults": faults,
+            "state": status["state"]}  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--axes", default="1,3", help="comma-separated: 1 and/or 3")
@@ -179,7 +240,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--fingerprint", action="store_true",
                         help="print the md5 of a 3-axis lockstep run's states instead")  # fmt: skip
+    parser.add_argument("--daemon", type=int, default=0, metavar="N",
+                        help="instead: N runs of the real daemon: status after a move")  # fmt: skip
     args = parser.parse_args(argv)
+    if args.daemon:
+        root = Path(__file__).resolve().parent.parent
+        runs = []
+        for _ in range(args.daemon):
+            runs.append(daemon_run(root))
+            c = runs[-1]["cycle"]
+            print(f"daemon: compute p50 {c['compute_p50_ns'] / 1e3:.0f} µs, p99 "
+                  f"{c['compute_p99_ns'] / 1e3:.0f} µs, skipped {c['skipped']}, settled "
+                  f"{runs[-1]['settled']}, faults {runs[-1]['faults']}", file=sys.stderr,
+                  flush=True)  # fmt: skip
+        print(json.dumps(runs, indent=2) if args.json else "\n".join(
+            f"compute p50 {r['cycle']['compute_p50_ns'] / 1e3:.0f} µs p99 "
+            f"{r['cycle']['compute_p99_ns'] / 1e3:.0f} µs skipped {r['cycle']['skipped']} "
+            f"settled {r['settled']} faults {r['faults']}" for r in runs))  # fmt: skip
+        return 0
     if args.fingerprint:
         print(fingerprint())
         return 0

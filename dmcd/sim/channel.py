@@ -67,7 +67,6 @@ class SimulatedChannel:
         self.carts: list[SimulatedCart] = []
         self._arrived: list[can.Message] = []  # taken from the end, not yet by every pair
         self._taken: list[int] = []  # per pair: how many of ``_arrived`` it has taken
-        self._relays = 0  # frames of pairs queued on the end, ever
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
 
@@ -92,9 +91,10 @@ class SimulatedChannel:
         relayed.frame = msg
         relayed.sender = sender
         q = self.bus.queue
-        if not put_unbounded(q, relayed):
+        if not q.queue:  # nothing came since the last drain: it is the latest arrival
+            self._arrived.append(relayed)
+        elif not put_unbounded(q, relayed):
             q.put(relayed)
-        self._relays += 1
 
     # ------------------------------------------------------------------ pumping
 
@@ -117,15 +117,15 @@ class SimulatedChannel:
         arrived = self._arrived
         taken = self._taken
         drain = self.bus.drain
+        waiting = self.bus.queue.queue  # the end's queue: what came since the last drain
         n = drain(arrived)
-        relays = self._relays
         for i, cart in enumerate(self.carts):
-            if self._relays != relays:  # what the pairs before it sent is its too
+            if waiting:  # came while the pairs before it worked: its too
                 n += drain(arrived)
-                relays = self._relays
             dispatch = cart._dispatch
-            for pos in range(taken[i], len(arrived)):
-                msg = arrived[pos]
+            start = taken[i]
+            # a copy: what this pair sends meanwhile is appended, and never its own
+            for msg in arrived[start:]:
                 if type(msg) is _Relayed:
                     if msg.sender != i:
                         dispatch(msg.frame)
@@ -134,11 +134,12 @@ class SimulatedChannel:
             taken[i] = len(arrived)
             if after is not None:
                 after(cart)
-        done = min(taken, default=len(arrived))
+        # each pair took all there was at its turn, and more came only later: the first
+        # pair has taken the least
+        done = taken[0] if taken else 0
         if done:
             del arrived[:done]
-            for i in range(len(taken)):
-                taken[i] -= done
+            self._taken = [t - done for t in taken]
         return n
 
     def start_thread(self) -> None:

@@ -83,10 +83,10 @@ _EMCY = struct.Struct("<HB5x")
 _HB_STATE = {s: bytes((s,)) for s in (NMT_BOOT, NMT_STOPPED, NMT_OPERATIONAL, NMT_PRE_OPERATIONAL)}
 _I32_MIN, _I32_MAX = -(1 << 31), (1 << 31) - 1
 _I16_MIN, _I16_MAX = -(1 << 15), (1 << 15) - 1
-
-
-def _clamp(value: int, low: int, high: int) -> int:
-    return low if value < low else (high if value > high else value)
+# drive_transition is a function of its arguments alone: the ones met are kept (a master
+# sends the same controlword cycle after cycle), up to a bound against a fuzzing master
+_TRANSITIONS: dict[tuple[State, int, int, bool], State] = {}
+_TRANSITIONS_KEPT = 4096
 
 
 class SimulatedEpos3:
@@ -328,8 +328,12 @@ class SimulatedEpos3:
                 limited = True
                 torque = limit if torque > 0.0 else -limit
         self.torque_nm = self._sign * torque  # on the plant, in the cart's direction
-        self.torque_permille = _clamp(round(torque * self._permille_per_nm), _I16_MIN, _I16_MAX)
-        self.current_ma = _clamp(round(torque * self._ma_per_nm), _I16_MIN, _I16_MAX)
+        permille = round(torque * self._permille_per_nm)  # clamped to int16, inlined
+        self.torque_permille = (
+            _I16_MIN if permille < _I16_MIN else (_I16_MAX if permille > _I16_MAX else permille)
+        )
+        ma = round(torque * self._ma_per_nm)
+        self.current_ma = _I16_MIN if ma < _I16_MIN else (_I16_MAX if ma > _I16_MAX else ma)
         if limited != self.limited:
             self.limited = limited
             self.refresh_statusword()
@@ -360,7 +364,12 @@ class SimulatedEpos3:
             return  # after a heartbeat loss, fault reset waits for NMT reset communication
         # the quick stop's end matters in QUICK_STOP_ACTIVE only (and costs a call)
         done = self._quick_stop_done() if state is State.QUICK_STOP_ACTIVE else True
-        new = drive_transition(state, cw, last, quick_stop_done=done)
+        key = (state, cw, last, done)
+        new = _TRANSITIONS.get(key)
+        if new is None:
+            new = drive_transition(state, cw, last, quick_stop_done=done)
+            if len(_TRANSITIONS) < _TRANSITIONS_KEPT:
+                _TRANSITIONS[key] = new
         if new != state:
             self.set_state(new)
             if state == State.FAULT:
