@@ -10,12 +10,14 @@ that a log of a lockstep run reads in simulated time (a virtual bus keeps it wit
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import can
 import canopen
 
 from dmcd.errors import ConfigError
+from dmcd.sim.virtual import stamped_frame
 
 
 class SimClock:
@@ -62,10 +64,15 @@ class SimNetwork(canopen.Network):
     def __init__(self, bus: can.BusABC, clock: SimClock) -> None:
         super().__init__(bus)
         self._bus = bus
+        # a virtual bus of ours takes the frames made here without a copy
+        self._send: Callable[[can.Message], None] = getattr(bus, "send_owned", bus.send)
         self.clock = clock
         self.frames_sent = 0
         self.frames_lost = 0
         self.bus_off = False
+        # each frame sent is passed here first (the other pairs behind one bus end:
+        # ``dmcd.sim.channel``)
+        self.sent: Callable[[can.Message], None] | None = None
         # canopen's LSS master listens for LSS responses; a slave simulation has no use
         # for it, and a frame on that COB-ID should count as unknown.
         self.unsubscribe(self.lss.LSS_RX_COBID)
@@ -80,13 +87,15 @@ class SimNetwork(canopen.Network):
             self.frames_lost += 1
             return
         self.frames_sent += 1
-        self._bus.send(
-            can.Message(
-                timestamp=self.clock.time_s,
-                arbitration_id=can_id,
-                is_extended_id=False,
-                is_remote_frame=remote,
-                data=data,
-                check=False,
-            )
-        )
+        msg = stamped_frame(self.clock.time_s, can_id, data, remote)
+        sent = self.sent
+        if sent is not None:
+            sent(msg)
+        self._send(msg)
+
+    def send_frame(self, msg: can.Message) -> None:
+        """Send ``msg`` as it is (an error frame: sent while the bus is off too)."""
+        sent = self.sent
+        if sent is not None:
+            sent(msg)
+        self._bus.send(msg)

@@ -83,10 +83,10 @@ _EMCY = struct.Struct("<HB5x")
 _HB_STATE = {s: bytes((s,)) for s in (NMT_BOOT, NMT_STOPPED, NMT_OPERATIONAL, NMT_PRE_OPERATIONAL)}
 _I32_MIN, _I32_MAX = -(1 << 31), (1 << 31) - 1
 _I16_MIN, _I16_MAX = -(1 << 15), (1 << 15) - 1
-
-
-def _clamp(value: int, low: int, high: int) -> int:
-    return low if value < low else (high if value > high else value)
+# drive_transition is a function of its arguments alone: the ones met are kept (a master
+# sends the same controlword cycle after cycle), up to a bound against a fuzzing master
+_TRANSITIONS: dict[tuple[State, int, int, bool], State] = {}
+_TRANSITIONS_KEPT = 4096
 
 
 class SimulatedEpos3:
@@ -185,16 +185,18 @@ class SimulatedEpos3:
         supervise heartbeats and the quick stop, send the due TPDOs and the heartbeat."""
         now = self.clock.time_ns
         faults = self.faults
-        if not faults.freeze_encoder:
-            self.latch_encoder(counts)
+        if not faults.freeze_encoder:  # latch_encoder(counts), inlined (every SYNC)
+            raw = self._motor_sign * counts + faults.encoder_offset_counts
+            self._encoder_raw = raw
+            c = self._polarity_sign * (raw - self._encoder_home)
+            self.position_counts = ((c + 0x80000000) & 0xFFFFFFFF) - 0x80000000
         if faults.not_following is not self._not_following:
             self._not_following = faults.not_following
             self.refresh_statusword()
             self.update_torque()
         self.speed_m_s = speed_m_s
-        self.velocity_rpm = _clamp(
-            round(self._sign * speed_m_s * self._rpm_per_m_s), _I32_MIN, _I32_MAX
-        )
+        rpm = round(self._sign * speed_m_s * self._rpm_per_m_s)
+        self.velocity_rpm = _I32_MIN if rpm < _I32_MIN else (_I32_MAX if rpm > _I32_MAX else rpm)
         for watch in self.watches:
             if watch.armed and now - watch.last_ns > watch.timeout_ns:
                 self._heartbeat_lost(watch)
@@ -228,8 +230,7 @@ class SimulatedEpos3:
             data = rx.pending
             if data is not None:
                 rx.pending = None
-                for setter, value in zip(rx.setters, rx.codec.unpack(data), strict=True):
-                    setter(value)
+                rx.apply(data)
                 applied = True
         if applied:
             self.update_torque()
@@ -257,7 +258,7 @@ class SimulatedEpos3:
                 if tx.count < tx.every:
                     continue
                 tx.count = 0
-            payload = tx.codec.pack(*[get() for get in tx.getters])
+            payload = tx.read()
             if not tx.every and payload == tx.last:
                 continue  # acyclic synchronous: only when it changed
             tx.last = payload
@@ -281,8 +282,7 @@ class SimulatedEpos3:
         if rx.synchronous:
             rx.pending = bytes(data)
         else:
-            for setter, value in zip(rx.setters, rx.codec.unpack(data), strict=True):
-                setter(value)
+            rx.apply(data)
             self.update_torque()
 
     def on_heartbeat(self, cob_id: int, data: bytes | bytearray, timestamp: float) -> None:
@@ -328,8 +328,12 @@ class SimulatedEpos3:
                 limited = True
                 torque = limit if torque > 0.0 else -limit
         self.torque_nm = self._sign * torque  # on the plant, in the cart's direction
-        self.torque_permille = _clamp(round(torque * self._permille_per_nm), _I16_MIN, _I16_MAX)
-        self.current_ma = _clamp(round(torque * self._ma_per_nm), _I16_MIN, _I16_MAX)
+        permille = round(torque * self._permille_per_nm)  # clamped to int16, inlined
+        self.torque_permille = (
+            _I16_MIN if permille < _I16_MIN else (_I16_MAX if permille > _I16_MAX else permille)
+        )
+        ma = round(torque * self._ma_per_nm)
+        self.current_ma = _I16_MIN if ma < _I16_MIN else (_I16_MAX if ma > _I16_MAX else ma)
         if limited != self.limited:
             self.limited = limited
             self.refresh_statusword()
@@ -358,7 +362,14 @@ class SimulatedEpos3:
         state = self.state
         if state == State.FAULT and self.fault_reset_blocked and cw & 0x80 and not last & 0x80:
             return  # after a heartbeat loss, fault reset waits for NMT reset communication
-        new = drive_transition(state, cw, last, quick_stop_done=self._quick_stop_done())
+        # the quick stop's end matters in QUICK_STOP_ACTIVE only (and costs a call)
+        done = self._quick_stop_done() if state is State.QUICK_STOP_ACTIVE else True
+        key = (state, cw, last, done)
+        new = _TRANSITIONS.get(key)
+        if new is None:
+            new = drive_transition(state, cw, last, quick_stop_done=done)
+            if len(_TRANSITIONS) < _TRANSITIONS_KEPT:
+                _TRANSITIONS[key] = new
         if new != state:
             self.set_state(new)
             if state == State.FAULT:
