@@ -507,8 +507,10 @@ class EthercatBus:
         """Read every slave's AL state; one of a pair out of OP latches a bus fault. A
         state 0 is no answer (SOEM leaves zeros where its read came back empty, e.g. the
         link down): a bus fault, but not a reason to set the slave up again. A state that
-        is no AL state at all is a stale reply SOEM matched by its datagram index (a
-        late frame after a stall of the link): read again, up to three times."""
+        is no AL state at all is a stale reply: SOEM's ecx_inframe (oshw/linux/nicdrv.c)
+        takes any frame whose first datagram's index equals the one awaited, whatever its
+        command, so a reply late from before a stall, its index reused since, is read as
+        the AL status: read again, up to three times."""
         for _ in range(3):
             self.master.read_state()
             if all(_plausible(self.slaves[d.node_id - 1].state) for _, d, _ in self._inputs):
