@@ -40,6 +40,8 @@ from dmcd.control.feedforward import FeedForward, FeedForwardConfig, FfPid, FfPi
 from dmcd.control.observer import Observer, ObserverConfig
 from dmcd.control.pid import AntiWindup, Pid
 from dmcd.control.split import CnSplit, SplitConfig
+from dmcd.control.vernier import HoldConfig, Vernier
+from dmcd.errors import ConfigError
 
 State = tuple[float, float, float, float]
 
@@ -68,6 +70,8 @@ class ControllerConfig:
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     feedforward: FeedForwardConfig = field(default_factory=FeedForwardConfig)
     ffpid: FfPidConfig = field(default_factory=FfPidConfig)
+    # the standstill preload dither and one-period position average (dmcd/control/vernier.py)
+    hold: HoldConfig = field(default_factory=HoldConfig)
 
 
 @dataclass(frozen=True)
@@ -146,6 +150,22 @@ class ControlLoop:
         self._skip_after_s = 1.5 * period_s  # a step later than this after the last skips
         self._inv_period = 1.0 / period_s
         self._pids = (self.cascade.vel, self.cascade.acc, self.ffpid.pid)
+        self.vernier: Vernier | None = None
+        dither = controller.hold
+        if dither.enabled and split.enabled and split.eps_bw > 0.0:
+            if not self.compliance > 0.0:
+                raise ConfigError(
+                    "controller.hold needs controller.compliance_m_per_n > 0 (the motors'"
+                    f" travel per preload force), got {self.compliance!r}"
+                )
+            self.vernier = Vernier(dither, mechanics.metres_per_count, 1.0 / (fpt * self.compliance))
+        self.near_m = dither.near_m
+        # the dither moves the motors' mean by nothing, each reading by under a count
+        self.moved_m = dither.moved_counts * mechanics.metres_per_count
+        self.skip_n = dither.friction_skip_n_per_s * period_s  # per cycle
+        self.coulomb_n = controller.feedforward.coulomb_n
+        self.vernier_on = False  # the averaged position is in use (with hysteresis ×2)
+        self.dither_nm = 0.0
         self.offset_m = 0.0  # set_position: the coordinate the encoders' zero stands for
         self.declared_m: float | None = None  # set_position, applied at the next measurement
 
@@ -257,6 +277,26 @@ class ControlLoop:
         x_cart = x - deflection * self.force_n
         self.x_cart = x_cart
         e_pos = x_ref - x_cart
+        dither = 0.0
+        vernier = self.vernier
+        if vernier is not None:
+            # standstill near the target: the dithered counts' one-period mean
+            near = self.near_m if not self.vernier_on else 2.0 * self.near_m
+            if settling and self.has_target and abs(self.target_m - x_cart) <= near:
+                self.vernier_on = True
+                x_avg = vernier.push(x_cart)
+                if abs(x_cart - x_avg) > self.moved_m:
+                    # the cart moves: the window stands for where it was; start it again here
+                    vernier.reset()
+                    x_avg = vernier.push(x_cart)
+                if vernier.full:
+                    e_pos = x_ref - x_avg
+                    if self.skip_n > 0.0 and self.scheme == "ppi" and e_pos != 0.0:
+                        self._skip_friction(e_pos)
+                dither = vernier.dither_nm()
+            elif self.vernier_on:
+                self.vernier_on = False
+                vernier.reset()
         if self.scheme == "ffpid":
             offset = self.ff.force_n(v_ref, a_ref)
             force = offset + self.ffpid.force_n(e_pos, v_ref - v_hat, a_ref - a_hat, offset, lim)
@@ -271,10 +311,28 @@ class ControlLoop:
             tau_a, tau_b, f = self.splitter.split(u, x - self.target_m, v_hat, a_hat)
         else:
             tau_a, tau_b, f = self.splitter.split(u, x - x_ref, v_hat - v_ref, a_hat - a_ref)
+        if dither != 0.0 and f > dither:
+            # less preload, the same sum: each motor eases along its contact
+            half = 0.5 * dither
+            tau_a -= half
+            tau_b += half
+            f -= dither
+        self.dither_nm = dither
         self.tau_a_nm, self.tau_b_nm, self.preload_nm = tau_a, tau_b, f
         if periods != 1:
             self._elapse(1)  # the one-period coefficients for the next cycle
         return tau_a, tau_b
+
+    def _skip_friction(self, e_pos: float) -> None:
+        """The integrator's force a step towards the error's side, up to the Coulomb force."""
+        pid = self.cascade.vel
+        goal = self.coulomb_n if e_pos > 0.0 else -self.coulomb_n
+        i = pid.i_term
+        if e_pos > 0.0:
+            if i < goal:
+                pid.i_term = min(goal, i + self.skip_n)
+        elif i > goal:
+            pid.i_term = max(goal, i - self.skip_n)
 
     def _elapse(self, periods: int) -> None:
         """The blocks with memory of time cover ``periods`` periods in the next update."""

@@ -6,6 +6,8 @@ configuration, so that ``dmcd simulate --move X1 --from X0 --set ...`` reproduce
 
 from __future__ import annotations
 
+import math
+import random
 from dataclasses import dataclass
 
 from dmcd.config import apply_overrides
@@ -99,3 +101,27 @@ SCENARIOS: dict[str, Scenario] = {
         (*WINDUP, "controller.cascade.vel.ki=5e4", "controller.antiwindup=conditioned"),
     ),
 }
+
+
+ACCURACY_TRAVEL_M = (-1.0, 1.0)
+"""Where the accuracy moves start and end: the daemon's default soft limits."""
+ACCURACY_DISTANCE_M = (1e-4, 0.2)
+"""The accuracy moves' lengths: 0.1 mm to 0.2 m, drawn log-uniform (every decade alike)."""
+
+
+def accuracy_moves(count: int, seed: int = 15) -> list[tuple[float, float]]:
+    """``count`` seeded moves (x0, x1) in m: start uniform over the travel, length
+    log-uniform over ``ACCURACY_DISTANCE_M``, directions alternating (both equally often);
+    a move that would leave the travel goes the other way."""
+    rng = random.Random(seed)
+    low, high = ACCURACY_TRAVEL_M
+    d_low, d_high = (math.log(d) for d in ACCURACY_DISTANCE_M)
+    moves = []
+    for k in range(count):
+        x0 = rng.uniform(low, high)
+        distance = math.exp(rng.uniform(d_low, d_high))
+        sign = 1.0 if k % 2 == 0 else -1.0
+        if not low <= x0 + sign * distance <= high:
+            sign = -sign
+        moves.append((x0, x0 + sign * distance))
+    return moves
