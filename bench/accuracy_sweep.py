@@ -39,10 +39,13 @@ def run(job: Job) -> tuple[Job, dict[str, Any], dict[str, Any] | None, dict[str,
     m = result.metrics
     # what the controller believed at the end: the motors' mean less the deflection F/2k
     col = {name: i for i, name in enumerate(result.columns)}
-    last = result.rows[-1]
+    # averaged over the hold's window (one dither period), as the hold averages it
+    window = result.rows[-config.controller.hold.period_cycles :]
     fpt = config.drives.mechanics().force_per_torque
-    belief = last[col["x"]] - config.controller.compliance_m_per_n * fpt * last[col["u"]]
-    m["belief_error"] = belief - last[col["x_true"]]
+    c = config.controller.compliance_m_per_n * fpt
+    m["belief_error"] = sum(r[col["x"]] - c * r[col["u"]] - r[col["x_true"]] for r in window) / len(
+        window
+    )
     if not compare:
         return job, m, None, None
     const = simulate(apply_overrides(Config(), [*base, "split.form=constant"]), x1, x0).metrics

@@ -164,6 +164,8 @@ class ControlLoop:
         self.moved_m = dither.moved_counts * mechanics.metres_per_count
         self.skip_n = dither.friction_skip_n_per_s * period_s  # per cycle
         self.coulomb_n = controller.feedforward.coulomb_n
+        self.creep_ki = dither.creep_ki_n_per_m_s * period_s  # per cycle
+        self.still_velocity = dither.still_velocity
         self.vernier_on = False  # the averaged position is in use (with hysteresis ×2)
         self.dither_nm = 0.0
         self.offset_m = 0.0  # set_position: the coordinate the encoders' zero stands for
@@ -291,8 +293,12 @@ class ControlLoop:
                     x_avg = vernier.push(x_cart)
                 if vernier.full:
                     e_pos = x_ref - x_avg
-                    if self.skip_n > 0.0 and self.scheme == "ppi" and e_pos != 0.0:
-                        self._skip_friction(e_pos)
+                    if self.still_velocity:
+                        # still for a window: the counts' flicker is the dither's and the
+                        # quantisation's, not motion (a count's flicker is 0.7 N of chatter)
+                        v_hat = 0.0
+                    if self.scheme == "ppi":
+                        self._creep(e_pos)
                 dither = vernier.dither_nm()
             elif self.vernier_on:
                 self.vernier_on = False
@@ -323,16 +329,18 @@ class ControlLoop:
             self._elapse(1)  # the one-period coefficients for the next cycle
         return tau_a, tau_b
 
-    def _skip_friction(self, e_pos: float) -> None:
-        """The integrator's force a step towards the error's side, up to the Coulomb force."""
+    def _creep(self, e_pos: float) -> None:
+        """The cart still near the target: the P-PI integrator's force a step towards the
+        error's side (fast up to the Coulomb force, then at ``creep_ki`` on the error)."""
         pid = self.cascade.vel
-        goal = self.coulomb_n if e_pos > 0.0 else -self.coulomb_n
         i = pid.i_term
+        i += self.creep_ki * e_pos
         if e_pos > 0.0:
-            if i < goal:
-                pid.i_term = min(goal, i + self.skip_n)
-        elif i > goal:
-            pid.i_term = max(goal, i - self.skip_n)
+            if i < self.coulomb_n:
+                i = min(self.coulomb_n, i + self.skip_n)
+        elif i > -self.coulomb_n:
+            i = max(-self.coulomb_n, i - self.skip_n)
+        pid.i_term = i
 
     def _elapse(self, periods: int) -> None:
         """The blocks with memory of time cover ``periods`` periods in the next update."""

@@ -48,6 +48,8 @@ class HoldConfig:
     near_m: float = 1e-5
     friction_skip_n_per_s: float = 0.0
     moved_counts: float = 1.0
+    creep_ki_n_per_m_s: float = 0.0
+    still_velocity: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
@@ -60,6 +62,7 @@ class HoldConfig:
             raise ConfigError(f"period_cycles must be an even integer in 4..10000, got {p!r}")
         check_gain("near_m", self.near_m)
         check_gain("friction_skip_n_per_s", self.friction_skip_n_per_s)
+        check_gain("creep_ki_n_per_m_s", self.creep_ki_n_per_m_s)
         if not (math.isfinite(self.moved_counts) and self.moved_counts > 0.0):
             raise ConfigError(f"moved_counts must be > 0, got {self.moved_counts!r}")
 
