@@ -48,6 +48,17 @@ controller:
     hold_velocity_m_s: 0.0005
     hysteresis: 2.0
     max_switch_jump_nm: 0.002
+  # at standstill within near_m of the target (issue 15): the preload dithered (a triangle
+  # sweeping each motor sweep_counts counts, period_cycles long), the position the mean of
+  # the last period_cycles readings (restarted when one is moved_counts off it), and the
+  # integrator's force taken across the static-friction band at friction_skip_n_per_s
+  hold:
+    enabled: true
+    sweep_counts: 1
+    period_cycles: 8
+    near_m: 1.0e-05
+    friction_skip_n_per_s: 200.0
+    moved_counts: 1.0
   feedforward:
     velocity_gain: 1.0
     mass_kg: 13.0

@@ -18,6 +18,8 @@ covers the time that passed, decided per block:
   error of 116 µm against 75 µm after 60 skipped deadlines mid-move).
 - PID derivative filters: the error's change over the gap, the filter pole over n·T
   (the mean slope, not n times it; kd is 0 in the shipped gains).
+- the standstill hold (``controller.hold``): its window and dither count cycles, not
+  time; a gap shortens the window's span, which the next cycles refill.
 - split and gain schedule: no memory of time (the split is a function of this cycle's
   errors, the schedule's zone of its errors with hysteresis, and a zone change is made
   bumpless by ``Cascade._switch`` whatever the time step): nothing to do.
@@ -150,24 +152,24 @@ class ControlLoop:
         self._skip_after_s = 1.5 * period_s  # a step later than this after the last skips
         self._inv_period = 1.0 / period_s
         self._pids = (self.cascade.vel, self.cascade.acc, self.ffpid.pid)
+        # the standstill hold (dmcd/control/vernier.py): needs the opposed preload to dither
+        hold = controller.hold
         self.vernier: Vernier | None = None
-        dither = controller.hold
-        if dither.enabled and split.enabled and split.eps_bw > 0.0:
+        if hold.enabled and split.enabled and split.eps_bw > 0.0:
             if not self.compliance > 0.0:
                 raise ConfigError(
                     "controller.hold needs controller.compliance_m_per_n > 0 (the motors'"
                     f" travel per preload force), got {self.compliance!r}"
                 )
-            self.vernier = Vernier(dither, mechanics.metres_per_count, 1.0 / (fpt * self.compliance))
-        self.near_m = dither.near_m
-        # the dither moves the motors' mean by nothing, each reading by under a count
-        self.moved_m = dither.moved_counts * mechanics.metres_per_count
-        self.skip_n = dither.friction_skip_n_per_s * period_s  # per cycle
+            per_m = 1.0 / (fpt * self.compliance)  # preload torque per metre of motor travel
+            self.vernier = Vernier(hold, mechanics.metres_per_count, per_m)
+        self.near_m = hold.near_m
+        # the dither moves the motors' mean by nothing: a count off the window's mean is motion
+        self.moved_m = hold.moved_counts * mechanics.metres_per_count
+        self.skip_n = hold.friction_skip_n_per_s * period_s  # per cycle
         self.coulomb_n = controller.feedforward.coulomb_n
-        self.creep_ki = dither.creep_ki_n_per_m_s * period_s  # per cycle
-        self.still_velocity = dither.still_velocity
         self.vernier_on = False  # the averaged position is in use (with hysteresis ×2)
-        self.dither_nm = 0.0
+        self.dither_nm = 0.0  # this cycle's preload reduction
         self.offset_m = 0.0  # set_position: the coordinate the encoders' zero stands for
         self.declared_m: float | None = None  # set_position, applied at the next measurement
 
@@ -281,7 +283,7 @@ class ControlLoop:
         e_pos = x_ref - x_cart
         dither = 0.0
         vernier = self.vernier
-        if vernier is not None:
+        if vernier is not None and deflection != 0.0:
             # standstill near the target: the dithered counts' one-period mean
             near = self.near_m if not self.vernier_on else 2.0 * self.near_m
             if settling and self.has_target and abs(self.target_m - x_cart) <= near:
@@ -293,12 +295,8 @@ class ControlLoop:
                     x_avg = vernier.push(x_cart)
                 if vernier.full:
                     e_pos = x_ref - x_avg
-                    if self.still_velocity:
-                        # still for a window: the counts' flicker is the dither's and the
-                        # quantisation's, not motion (a count's flicker is 0.7 N of chatter)
-                        v_hat = 0.0
-                    if self.scheme == "ppi":
-                        self._creep(e_pos)
+                    if self.skip_n > 0.0 and self.scheme == "ppi":
+                        self._skip_friction(e_pos)
                 dither = vernier.dither_nm()
             elif self.vernier_on:
                 self.vernier_on = False
@@ -323,24 +321,24 @@ class ControlLoop:
             tau_a -= half
             tau_b += half
             f -= dither
+        else:
+            dither = 0.0
         self.dither_nm = dither
         self.tau_a_nm, self.tau_b_nm, self.preload_nm = tau_a, tau_b, f
         if periods != 1:
             self._elapse(1)  # the one-period coefficients for the next cycle
         return tau_a, tau_b
 
-    def _creep(self, e_pos: float) -> None:
+    def _skip_friction(self, e_pos: float) -> None:
         """The cart still near the target: the P-PI integrator's force a step towards the
-        error's side (fast up to the Coulomb force, then at ``creep_ki`` on the error)."""
+        error's side, up to the believed Coulomb force (a stuck cart stays where it is)."""
         pid = self.cascade.vel
         i = pid.i_term
-        i += self.creep_ki * e_pos
         if e_pos > 0.0:
             if i < self.coulomb_n:
-                i = min(self.coulomb_n, i + self.skip_n)
-        elif i > -self.coulomb_n:
-            i = max(-self.coulomb_n, i - self.skip_n)
-        pid.i_term = i
+                pid.i_term = min(self.coulomb_n, i + self.skip_n)
+        elif e_pos < 0.0 and i > -self.coulomb_n:
+            pid.i_term = max(-self.coulomb_n, i - self.skip_n)
 
     def _elapse(self, periods: int) -> None:
         """The blocks with memory of time cover ``periods`` periods in the next update."""

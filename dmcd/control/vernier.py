@@ -1,14 +1,20 @@
-"""Sub-count position at standstill: a preload dither and a one-period average (issue 15).
+"""The standstill hold (issue 15): a preload dither, a one-period mean, a friction skip.
 
 Under the split's opposed preload P the motors sit on opposite contacts: y_a = x + δ +
 F_a/k and y_b = x − δ + F_b/k with F_a − F_b = P and F_a + F_b = F, the cart's force.
 Lowering P by ΔP moves motor a back by ΔP/2k and motor b forward by as much: their mean
 (what the controller reads, x + F/2k) and the force on the cart stay what they were, but
-each encoder sweeps across its counts. A triangle of ΔP = ``sweep_counts``·q·2k sweeps
-each motor over exactly that many counts, uniformly; the mean over one period of the
-centre-of-count reading is then the mean of the true motor positions (the average of
-floor(u + s) over s uniform on [0, 1) is u), not a count's centre ±q/2 from it. The
-dither only lowers the preload (never beyond ``eps_bw``), so no torque grows.
+each encoder sweeps across its counts. Swept slowly over exactly n counts, the mean of
+the centre-of-count readings over one period is the mean of the true motor positions
+(the average of floor(u + s) over s uniform on [0, 1) is u), not a count's centre ±q/2
+from it. The triangle's amplitude is ΔP = ``sweep_counts``·q·2k (from the loop's
+``compliance_m_per_n`` = 1/2k); it only lowers the preload, so no torque grows.
+
+On the reference cart the shortest window wins: 8 cycles (125 Hz, above the 100 Hz of a
+2.5 kg motor on its 1e6 N/m contact) sweeps each motor 1.3-1.8 counts rather than one,
+yet the window's mean stays within 0.1 µm rms of the true position at the end of 48
+moves, and its 4 ms lag lets the hold stop micro-slips that a 40-cycle window (20 ms)
+lets run past the target (bench/accuracy_sweep.py; README text of issue 15).
 
 ``Vernier`` keeps the running sum of the last ``period_cycles`` cart positions the loop
 formed (x_meas − F/2k) and the dither's phase; plain floats, O(1) per cycle.
@@ -27,10 +33,9 @@ from dmcd.errors import ConfigError
 class HoldConfig:
     """The standstill hold: on after the move has ended, within ``near_m`` of the target.
 
-    ``sweep_counts``: counts each motor sweeps (an integer makes the average exact);
-    ``period_cycles``: the triangle's period and the average's window (even, ≥ 4): slow
-    beside the motor-on-contact resonance (2.5 kg on 1e6 N/m: 100 Hz), so the motors
-    follow the force quasi-statically; ``near_m``: the position error (instant reading)
+    ``sweep_counts``: counts each motor sweeps at the quasi-static amplitude;
+    ``period_cycles``: the triangle's period and the average's window (even, ≥ 4);
+    ``near_m``: the position error (instant reading)
     within which the averaged position replaces the instant one;
     ``moved_counts``: an instant position this far (counts) from the window's mean means
     the cart moves: the window restarts there, the instant position is used meanwhile;
@@ -42,14 +47,12 @@ class HoldConfig:
     there takes seconds to be pulled back at the integrator's rate); 0 = off.
     """
 
-    enabled: bool = False
+    enabled: bool = True
     sweep_counts: int = 1
-    period_cycles: int = 40
+    period_cycles: int = 8
     near_m: float = 1e-5
-    friction_skip_n_per_s: float = 0.0
+    friction_skip_n_per_s: float = 200.0
     moved_counts: float = 1.0
-    creep_ki_n_per_m_s: float = 0.0
-    still_velocity: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
@@ -62,7 +65,6 @@ class HoldConfig:
             raise ConfigError(f"period_cycles must be an even integer in 4..10000, got {p!r}")
         check_gain("near_m", self.near_m)
         check_gain("friction_skip_n_per_s", self.friction_skip_n_per_s)
-        check_gain("creep_ki_n_per_m_s", self.creep_ki_n_per_m_s)
         if not (math.isfinite(self.moved_counts) and self.moved_counts > 0.0):
             raise ConfigError(f"moved_counts must be > 0, got {self.moved_counts!r}")
 

@@ -17,6 +17,15 @@ from dmcd.schema import Config
 FIG3 = (0.05, 0.10)
 """The seed's Figure 3 move in SI (m)."""
 
+FAST = (
+    "move.smax=1e7",
+    "move.vmax=1",
+    "move.amax=30",
+    "move.jmax=1000",
+    "controller.cascade.vel.ki=8e4",
+)
+"""The fast move of the README's gain-schedule figures: third order, within the torque."""
+
 WINDUP = (
     "move.smax=1e7",  # third order: snap effectively unbounded, jerk-limited moves
     "move.vmax=1.0",
