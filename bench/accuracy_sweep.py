@@ -34,7 +34,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout too
 
 from dmcd.config import apply_overrides
-from dmcd.runtime.scenarios import FAST, FIG3, accuracy_moves
+from dmcd.runtime.scenarios import FAST, FIG3, SEED_SCHEDULE, accuracy_moves
 from dmcd.runtime.simulate import SimulationResult, simulate
 from dmcd.schema import Config
 
@@ -42,63 +42,38 @@ UM = 1e6
 
 Job = tuple[float, float, int, tuple[str, ...], bool]
 
+OFF = "controller.schedule.enabled=false"
+
+
+def _vel(scale: float, near_m: float) -> tuple[str, ...]:
+    """The velocity P gain ×``scale`` within ``near_m`` (position gain, integrator kept)."""
+    return (
+        f"controller.schedule.near_position_m={near_m:g}",
+        "controller.schedule.near_pos_scale=1",
+        f"controller.schedule.near_vel_scale={scale:g}",
+        "controller.schedule.drop_velocity_error=false",
+    )
+
+
 SCHEDULES: dict[str, tuple[str, ...]] = {
-    "none (default)": (),
-    "seed ×1/100, 2 mm": ("controller.schedule.enabled=true",),
-    "seed ×1/100, no hold": ("controller.schedule.enabled=true", "controller.hold.enabled=false"),
-    "none, no hold": ("controller.hold.enabled=false",),
+    "vel P ×0.1, 0.3 µm (default)": (),
+    "none": (OFF,),
+    "none, no hold": (OFF, "controller.hold.enabled=false"),
+    "seed ×1/100, 2 mm": SEED_SCHEDULE,
+    "seed ×1/100, no hold": (*SEED_SCHEDULE, "controller.hold.enabled=false"),
     "×0.3 both, 2 mm": (
-        "controller.schedule.enabled=true",
+        "controller.schedule.near_position_m=2e-3",
         "controller.schedule.near_pos_scale=0.3",
         "controller.schedule.near_vel_scale=0.3",
+        "controller.schedule.drop_velocity_error=true",
     ),
-    "vel P ×0.1, 2 mm": (
-        "controller.schedule.enabled=true",
-        "controller.schedule.near_pos_scale=1",
-        "controller.schedule.near_vel_scale=0.1",
-        "controller.schedule.drop_velocity_error=false",
-    ),
-    "vel P ×0.3, 2 mm": (
-        "controller.schedule.enabled=true",
-        "controller.schedule.near_pos_scale=1",
-        "controller.schedule.near_vel_scale=0.3",
-        "controller.schedule.drop_velocity_error=false",
-    ),
-    "vel P ×0.3, 5 µm": (
-        "controller.schedule.enabled=true",
-        "controller.schedule.near_position_m=5e-6",
-        "controller.schedule.near_pos_scale=1",
-        "controller.schedule.near_vel_scale=0.3",
-        "controller.schedule.drop_velocity_error=false",
-    ),
-    "vel P ×0.1, 2 µm": (
-        "controller.schedule.enabled=true",
-        "controller.schedule.near_position_m=2e-6",
-        "controller.schedule.near_pos_scale=1",
-        "controller.schedule.near_vel_scale=0.1",
-        "controller.schedule.drop_velocity_error=false",
-    ),
-    "vel P ×0.1, 0.3 µm": (
-        "controller.schedule.enabled=true",
-        "controller.schedule.near_position_m=3e-7",
-        "controller.schedule.near_pos_scale=1",
-        "controller.schedule.near_vel_scale=0.1",
-        "controller.schedule.drop_velocity_error=false",
-    ),
-    "vel P ×0.3, 0.3 µm": (
-        "controller.schedule.enabled=true",
-        "controller.schedule.near_position_m=3e-7",
-        "controller.schedule.near_pos_scale=1",
-        "controller.schedule.near_vel_scale=0.3",
-        "controller.schedule.drop_velocity_error=false",
-    ),
-    "vel P ×0.1, 0.5 µm": (
-        "controller.schedule.enabled=true",
-        "controller.schedule.near_position_m=5e-7",
-        "controller.schedule.near_pos_scale=1",
-        "controller.schedule.near_vel_scale=0.1",
-        "controller.schedule.drop_velocity_error=false",
-    ),
+    "vel P ×0.1, 2 mm": _vel(0.1, 2e-3),
+    "vel P ×0.3, 2 mm": _vel(0.3, 2e-3),
+    "vel P ×0.3, 5 µm": _vel(0.3, 5e-6),
+    "vel P ×0.1, 2 µm": _vel(0.1, 2e-6),
+    "vel P ×0.1, 0.5 µm": _vel(0.1, 5e-7),
+    "vel P ×0.3, 0.3 µm": _vel(0.3, 3e-7),
+    "vel P ×0.1, 0.3 µm, no hold": ("controller.hold.enabled=false",),
 }
 """The schedule's forms ``--schedule`` compares (overrides on the defaults)."""
 
@@ -149,8 +124,11 @@ def sweep(args: argparse.Namespace) -> None:
     print(head)
     print("|" + "---:|" * (head.count("|") - 1))
     worst: dict[int, list[float]] = {s: [] for s in args.substeps}
+    finals: dict[int, list[float]] = {s: [] for s in args.substeps}
+    rmss: dict[int, list[float]] = {s: [] for s in args.substeps}
     chatters: dict[int, list[float]] = {s: [] for s in args.substeps}
     ratios: list[float] = []
+    energies: list[float] = []
     with ProcessPoolExecutor(2) as pool:
         for (x0, x1, s, _, _), m, const, bare in pool.map(run, jobs):
             settle = m["settle_time"]
@@ -163,18 +141,26 @@ def sweep(args: argparse.Namespace) -> None:
             if const is not None and bare is not None:
                 ratio = abs(bare["final_error"]) / max(abs(m["final_error"]), 1e-9)
                 ratios.append(ratio)
-                line += f" {m['energy'] / const['energy']:.2f} | {ratio:.0f} |"
+                energies.append(m["energy"] / const["energy"])
+                line += f" {energies[-1]:.2f} | {ratio:.0f} |"
             print(line, flush=True)
             worst[s].append(max(abs(m["final_error"]), m["rms_error_standstill"]))
+            finals[s].append(abs(m["final_error"]))
+            rmss[s].append(m["rms_error_standstill"])
             chatters[s].append(m["chatter"])
     for s, errors in worst.items():
         within = sum(e <= 1e-6 for e in errors)
         print(
             f"\n{s} substeps: worst {max(errors) * UM:.2f} µm, median "
             f"{statistics.median(errors) * UM:.2f} µm (max of |final|, rms), "
-            f"{within}/{len(errors)} within 1 µm; torque chatter Δu rms median "
-            f"{statistics.median(chatters[s]) * 1e3:.3f} mN·m"
+            f"{within}/{len(errors)} within 1 µm; |final| worst {max(finals[s]) * UM:.2f}, "
+            f"median {statistics.median(finals[s]) * UM:.2f} µm; rms worst "
+            f"{max(rmss[s]) * UM:.2f}, median {statistics.median(rmss[s]) * UM:.2f} µm; "
+            f"torque chatter Δu rms median {statistics.median(chatters[s]) * 1e3:.3f} mN·m"
         )
+    if energies:
+        print(f"∫τ² / constant preload: max {max(energies):.3f}, median "
+              f"{statistics.median(energies):.2f}")  # fmt: skip
     if ratios:
         print(f"no split / split final error: min {min(ratios):.0f}×, median "
               f"{statistics.median(ratios):.0f}×")  # fmt: skip

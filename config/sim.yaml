@@ -39,12 +39,16 @@ controller:
       ki: 0.0
       kd: 0.0
       n: 100.0
+  # near the target at standstill (issue 15): the velocity gain x0.1 within 0.3 um of the
+  # target (on the hold's averaged position), the position gain and the integrator kept: a
+  # quieter torque at standstill. The seed's x0.01 on both P gains within 2 mm starves the
+  # integrator (README: the schedule scenario)
   schedule:
-    enabled: false
-    near_position_m: 0.002
-    near_pos_scale: 0.01
-    near_vel_scale: 0.01
-    drop_velocity_error: true
+    enabled: true
+    near_position_m: 3.0e-07
+    near_pos_scale: 1.0
+    near_vel_scale: 0.1
+    drop_velocity_error: false
     hold_velocity_m_s: 0.0005
     hysteresis: 2.0
     max_switch_jump_nm: 0.002

@@ -75,11 +75,12 @@ def test_the_defaults_the_readme_explains() -> None:
     assert (tuple(c.split.derivatives), c.split.eps_th, c.split.eps_bw) == ((0,), 1e-3, 0.05)
     assert c.controller.compliance_m_per_n == 5e-7
     assert c.plant.contact_stiffness_n_per_m == 1e6
-    assert c.controller.schedule.enabled is False
-    assert (c.controller.schedule.near_pos_scale, c.controller.schedule.near_vel_scale) == (
-        0.01,
-        0.01,
-    )
+    sch = c.controller.schedule  # "the velocity gain ×0.1 within 0.3 µm of the target"
+    assert sch.enabled is True and sch.drop_velocity_error is False
+    assert (sch.near_position_m, sch.near_pos_scale, sch.near_vel_scale) == (3e-7, 1.0, 0.1)
+    hold = c.controller.hold  # "a triangle of 8 cycles ... within 10 µm ... at 200 N/s"
+    assert (hold.enabled, hold.period_cycles, hold.sweep_counts) == (True, 8, 1)
+    assert (hold.near_m, hold.friction_skip_n_per_s) == (1e-5, 200.0)
     # "the Stribeck slope (≈ 1700 N·s/m of negative damping just above v = 0)": the
     # steepest fall of (F_s − F_c)·exp(−(v/v_s)²), at v = v_s/√2, less the viscous slope
     p = c.plant

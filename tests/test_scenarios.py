@@ -153,12 +153,12 @@ def test_the_results_prose_figures() -> None:
     """The figures the README's results bullets derive from the table, and the ones at
     64 substeps, each to the digits printed there."""
     split, bare = metrics("split"), metrics("no-split")
-    assert round(bare["final_error"] / UM, 1) == -98.5  # "ends −98.5 µm off"
-    assert round(bare["final_error"] / split["final_error"]) == -310  # "310× further off"
-    assert round(bare["final_error_measured"] / UM, 1) == 2.5  # "the encoders read +2.5 µm"
+    assert round(bare["final_error"] / UM, 1) == -95.9  # "ends −95.9 µm off"
+    assert round(bare["final_error"] / split["final_error"], -2) == 7400  # "7400× further off"
+    assert round(bare["final_error_measured"] / UM, 1) == 4.0  # "the encoders read +4.0 µm"
     fine = (FINE, "virtual")
-    assert round(metrics("split", fine)["final_error"] / UM, 2) == 0.48  # "At 64 substeps"
-    assert round(metrics("no-split", fine)["final_error"] / UM, 1) == -98.5
+    assert round(metrics("split", fine)["final_error"] / UM, 2) == -0.04  # "At 64 substeps"
+    assert round(metrics("no-split", fine)["final_error"] / UM, 1) == -100.5
     assert round(metrics("schedule")["final_error"] / UM, 1) == -8.5
     assert round(metrics("schedule", fine)["final_error"] / UM, 1) == -2.3
     plain, cond = metrics("windup-plain"), metrics("windup-conditioned")
@@ -167,7 +167,7 @@ def test_the_results_prose_figures() -> None:
     assert round(mild["settle_time"] / mild_cond["settle_time"], 2) == 1.66  # "1.66× faster"
     assert round(mild["overshoot"] / mild_cond["overshoot"], 2) == 1.85  # "1.85× less"
     energy = split["energy"] / metrics("constant-preload")["energy"]
-    assert round(energy, 2) == 0.32  # "ratio 0.32"
+    assert round(energy, 2) == 0.30  # "ratio 0.30"
     # "asks 45 m/s² of a cart whose motors give 36.5": the split's lowered limit, 13 kg
     config, plant = Config(), Config().plant
     u_limit_nm = 2 * config.drives.torque_max_nm - config.split.eps_bw
@@ -262,7 +262,7 @@ def test_ffpid_holds_the_target_to_micrometres(sub: Run) -> None:
 
 @RESOLUTIONS
 def test_the_seed_schedule_ends_further_off_than_none(sub: Run) -> None:
-    """Why the schedule is off by default: ×1/100 starves the integrator (README)."""
+    """Why the seed's schedule is not the default's: ×1/100 starves the integrator (README)."""
     scheduled, plain = metrics("schedule", sub), metrics("split", sub)
     assert metrics("schedule", sub)["zone_switches"] >= 1
     assert abs(scheduled["final_error"]) > 2 * abs(plain["final_error"])

@@ -37,17 +37,25 @@ Scheme = Literal["ppi", "ppipi", "ffpid"]
 
 @dataclass(frozen=True)
 class ScheduleConfig:
-    """Gain schedule near the target (docs/model.md §4); thresholds on the observer's estimates.
+    """Gain schedule near the target (docs/model.md §4); thresholds on the observer's estimates
+    (the position error on the standstill hold's averaged position when that is in use).
 
-    Off by default: on the reference cart the seed's ×1/100 leaves the integrator too weak
-    to pull a cart that arrives tens of µm off through static friction (README).
+    The default keeps the seed's purpose, a quiet hold, without its ×1/100: within 0.3 µm
+    of the target (the hold's mean, well below a 1.53 µm count) the velocity gain is ×0.1,
+    the position gain and the integrator unchanged. The velocity P term is what turns the
+    quantised velocity into torque noise at standstill: the cycle-to-cycle torque change
+    drops ~5× (median 0.17 against 1.0 mN·m over 24 seeded moves at 16 and 64 substeps),
+    settling and the worst final error unchanged, since the zone is entered only once the
+    cart already stands within 0.3 µm. The seed's ×1/100 on both P gains within 2 mm
+    starves the integrator, and a cart that arrives tens of µm off creeps through static
+    friction for seconds (README; ``bench/accuracy_sweep.py --schedule``).
     """
 
-    enabled: bool = False
-    near_position_m: float = 2e-3
-    near_pos_scale: float = 0.01
-    near_vel_scale: float = 0.01
-    drop_velocity_error: bool = True
+    enabled: bool = True
+    near_position_m: float = 3e-7
+    near_pos_scale: float = 1.0
+    near_vel_scale: float = 0.1
+    drop_velocity_error: bool = False
     hold_velocity_m_s: float = 5e-4
     hysteresis: float = 2.0
     max_switch_jump_nm: float = 2e-3

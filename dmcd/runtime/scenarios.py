@@ -26,6 +26,14 @@ FAST = (
 )
 """The fast move of the README's gain-schedule figures: third order, within the torque."""
 
+SEED_SCHEDULE = (
+    "controller.schedule.near_position_m=2e-3",
+    "controller.schedule.near_pos_scale=0.01",
+    "controller.schedule.near_vel_scale=0.01",
+    "controller.schedule.drop_velocity_error=true",
+)
+"""The seed's gain schedule (the default's zone and scales replaced; the default is on)."""
+
 WINDUP = (
     "move.smax=1e7",  # third order: snap effectively unbounded, jerk-limited moves
     "move.vmax=1.0",
@@ -67,9 +75,9 @@ SCENARIOS: dict[str, Scenario] = {
         ("split.reference=trajectory",),
     ),
     "schedule": Scenario(
-        "the seed's gain schedule (P gains x1/100 near the target)",
+        "the seed's gain schedule (P gains x1/100 within 2 mm, no velocity error)",
         *FIG3,
-        ("controller.schedule.enabled=true",),
+        SEED_SCHEDULE,
     ),
     "ppipi": Scenario(
         "P-PI-PI with the alpha-beta-gamma observer (30 Hz)",
