@@ -42,6 +42,17 @@ METRIC_KEYS = (
 )  # fmt: skip
 
 
+SEED_SCHEDULE = ScheduleConfig(
+    enabled=True,
+    near_position_m=2e-3,
+    near_pos_scale=0.01,
+    near_vel_scale=0.01,
+    drop_velocity_error=True,
+)
+"""The seed's schedule: NEAR within 2 mm, HOLD (the velocity error dropped) under 0.5 mm/s
+(the default's is NEAR alone within 0.3 µm: the zone tests need all three)."""
+
+
 def cascade(
     *,
     nested: bool = False,
@@ -49,8 +60,9 @@ def cascade(
     config: CascadeConfig | None = None,
     **schedule: Any,
 ) -> Cascade:
-    """A cascade on the reference cart with the schedule enabled unless told otherwise."""
-    sch = ScheduleConfig(**{"enabled": True, **schedule})
+    """A cascade on the reference cart with the seed's schedule (its three zones) unless
+    told otherwise."""
+    sch = dataclasses.replace(SEED_SCHEDULE, **schedule)
     return Cascade(
         config or CascadeConfig(),
         sch,
@@ -539,7 +551,7 @@ def test_split_against_target_or_trajectory_mid_move() -> None:
 
 
 def test_track_has_no_target_and_never_settles() -> None:
-    loop = loop_with(controller={"schedule": ScheduleConfig(enabled=True)})
+    loop = loop_with(controller={"schedule": SEED_SCHEDULE})
     ref = Sine(0.05, 0.0, 1.0)  # a constant reference function: tracked exactly
     loop.track(ref, 0.0)
     c = counts_at(loop, 0.05)
@@ -549,7 +561,7 @@ def test_track_has_no_target_and_never_settles() -> None:
     assert not loop.has_target
     assert loop.preload_nm == pytest.approx(0.05, rel=1e-3)  # measured against the reference
     # the same standstill held as a target settles into the schedule's zones
-    held = loop_with(controller={"schedule": ScheduleConfig(enabled=True)})
+    held = loop_with(controller={"schedule": SEED_SCHEDULE})
     held.hold(0.05)
     for k in range(50):
         held.step(k * T, c, c)
@@ -569,7 +581,7 @@ def test_track_splits_against_the_reference_not_an_old_target() -> None:
 
 
 def test_follow_then_settles_after_the_move() -> None:
-    loop = loop_with(controller={"schedule": ScheduleConfig(enabled=True)})
+    loop = loop_with(controller={"schedule": SEED_SCHEDULE})
     traj = plan(0.05, 0.0501, FIG3_LIMITS)
     loop.follow(traj, 0.0, traj.duration, 0.0501)
     k = 0
