@@ -36,10 +36,14 @@ def _matrices(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return x, v, a, j
 
 
-def max_distance(
+def max_distance_dense(
     duration: float, length: float, limits: tuple[float, float, float, float], n: int
 ) -> float:
-    """Largest distance (in units of ``length``) a rest-to-rest move of ``duration`` can cover."""
+    """Largest distance (in units of ``length``) a rest-to-rest move of ``duration`` can cover.
+
+    The dense form: the snap steps are the only variables, the grid points' v, a, j their
+    Toeplitz images (n^2 nonzeros). ``max_distance`` solves the same LP sparsely.
+    """
     vmax, amax, jmax, smax = limits
     x, v, a, j = _matrices(n)
     t = duration
@@ -60,6 +64,21 @@ def max_distance(
     return float(-res.fun)
 
 
+def max_distance(
+    duration: float, length: float, limits: tuple[float, float, float, float], n: int
+) -> float:
+    """Largest distance (in units of ``length``) a rest-to-rest move of ``duration`` can cover.
+
+    The LP of ``max_distance_dense`` (n equal steps, the bounds at grid points 1..n-1, rest
+    at n) in the sparse form of ``extreme_rest_position``: the states at grid points are
+    variables too, tied by the one-step maps, so the matrix has ~10 n nonzeros, not n^2.
+    """
+    ext = extreme_rest_position(duration, (0.0, 0.0, 0.0, 0.0), limits, n, 1.0, uniform=True)
+    if ext is None:  # cannot happen: zero snap throughout is feasible
+        raise RuntimeError(f"LP infeasible at rest at T={duration}")
+    return ext / length
+
+
 @dataclass(frozen=True)
 class LpBound:
     duration: float
@@ -72,15 +91,21 @@ def lp_min_time(
     t_hi: float,
     n: int = 400,
     rel_tol: float = 2e-5,
+    dense: bool = False,
 ) -> LpBound:
-    """Smallest T (s) at which the LP reaches ``length`` (m); ``t_hi`` must be feasible-ish."""
+    """Smallest T (s) at which the LP reaches ``length`` (m); ``t_hi`` must be feasible-ish.
+
+    ``dense``: solve each LP in the dense form (``max_distance_dense``), the reference the
+    sparse form is checked against (tests/test_from_state_lp.py).
+    """
+    reach = max_distance_dense if dense else max_distance
     evals = 0
     hi = t_hi
-    d_hi = max_distance(hi, length, limits, n)
+    d_hi = reach(hi, length, limits, n)
     evals += 1
     while d_hi < 1.0:
         hi *= 1.2
-        d_hi = max_distance(hi, length, limits, n)
+        d_hi = reach(hi, length, limits, n)
         evals += 1
     lo, d_lo = 0.0, 0.0
     while hi - lo > rel_tol * hi:
@@ -88,7 +113,7 @@ def lp_min_time(
         guess = lo + (1.0 - d_lo) * (hi - lo) / (d_hi - d_lo)
         width = hi - lo
         mid = min(max(guess, lo + 0.1 * width), hi - 0.1 * width)
-        d = max_distance(mid, length, limits, n)
+        d = reach(mid, length, limits, n)
         evals += 1
         if d >= 1.0:
             hi, d_hi = mid, d
@@ -170,11 +195,12 @@ class _SolverTrouble(RuntimeError):
 
 
 def extreme_rest_position(
-    duration: float, state: State4, limits: Limits4, n: int, sign: float
+    duration: float, state: State4, limits: Limits4, n: int, sign: float, uniform: bool = False
 ) -> float | None:
     """``sign`` * the largest ``sign`` * x at which the LP is at rest at ``duration``, or None.
 
     None: no grid move of that duration from ``state`` reaches rest within the bounds.
+    ``uniform``: ``n`` equal steps (the rest-to-rest oracle's grid) instead of ``step_ratios``.
     HiGHS now and then ends "unknown" on a well-posed instance (one in a few hundred, seen at
     n = 600); then its other solvers, then T nudged by 1e-7 relative (far below the search's
     rel_tol), are tried before giving up.
@@ -183,7 +209,7 @@ def extreme_rest_position(
         for method, options in _SOLVERS:
             try:
                 return _extreme_at(
-                    duration * (1.0 + nudge), state, limits, n, sign, method, options
+                    duration * (1.0 + nudge), state, limits, n, sign, method, options, uniform
                 )
             except _SolverTrouble:
                 continue
@@ -198,13 +224,14 @@ def _extreme_at(
     sign: float,
     method: str,
     options: dict[str, object],
+    uniform: bool = False,
 ) -> float | None:
     """One solve of ``extreme_rest_position`` with one HiGHS solver."""
     from scipy.sparse import coo_matrix
 
     vmax, amax, jmax, smax = limits
     x0, v0, a0, j0 = state
-    r = step_ratios(duration, state, limits, n)
+    r = np.ones(n) if uniform else step_ratios(duration, state, limits, n)
     h = duration / n  # the unit of the ratios r
     # bounds in units where a full-snap step of length h changes j by sj, a by sa, ...
     sj, sa, sv, sx = smax * h, smax * h**2, smax * h**3, smax * h**4

@@ -113,9 +113,13 @@ def test_cases_cover_every_kind_with_a_moving_state() -> None:
 def test_oracle_from_rest_matches_the_rest_to_rest_oracle() -> None:
     # the sparse from-state LP at rest is the dense rest-to-rest LP (same grid, same bounds)
     limits = (0.04, 0.02, 0.03, 0.1)  # the seed's Figure 3, in m
-    dense = lp_min_time(0.05, limits, t_hi=4.4, n=200).duration
+    dense = lp_min_time(0.05, limits, t_hi=4.4, n=200, dense=True).duration
     sparse = lp_min_time_from((0.05, 0.0, 0.0, 0.0), 0.1, limits, t_hi=4.4, n=200).duration
     assert sparse == pytest.approx(dense, rel=4e-5)
+    # and the rest-to-rest oracle's own sparse form (tests/test_optimal_lp.py uses it) is
+    # the same LP as the dense one: the same bound up to the solvers' rounding
+    rest = lp_min_time(0.05, limits, t_hi=4.4, n=200).duration
+    assert rest == pytest.approx(dense, rel=1e-9)
     assert sparse == pytest.approx(4.1987, rel=2e-4)  # the LP's t_f for Figure 3
 
 
