@@ -60,7 +60,10 @@ def run_move(h: Harness, params: dict[str, float]) -> tuple[float, float, float]
     to = x0 + 0.002 if x0 < 0.06 else x0 - 0.002
     start = h.daemon.axis.ring.count
     result = h.call("move", position=to, **params)
-    h.until(lambda: not h.status()["moving"], 20_000)
+    # status "moving" is machine.moving: asked of the machine each cycle (not the whole
+    # status), then of the status at the cycle it ends
+    h.until(lambda: not h.daemon.machine.moving, 20_000)
+    assert not h.status()["moving"]
     rows = h.daemon.axis.ring.snapshot()[-(h.daemon.axis.ring.count - start) :]
     cols = h.daemon.axis.ring.columns
     iv, ia = cols.index("v_ref"), cols.index("a_ref")

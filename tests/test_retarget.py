@@ -69,9 +69,14 @@ class Log:
             assert d.axis.runner.report is None, d.axis.runner.report
 
     def until_settled(self, limit: int) -> None:
+        machine = self.h.daemon.machine
         for _ in range(limit):
             self.cycles(1)  # settled is judged after a cycle, not in the window of a move
-            if self.h.status()["settled"]:
+            # status "settled" is machine.settled_now() (Daemon._build_status): asked of the
+            # machine each cycle, of the status itself at the cycle it turns true (building
+            # and decoding the whole status every cycle was ~half of this file's time)
+            if machine.settled_now():
+                assert self.h.status()["settled"]
                 return
         raise AssertionError(self.h.status())
 
