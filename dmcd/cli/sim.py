@@ -89,15 +89,6 @@ def run_sim_drives(args: argparse.Namespace) -> int:
     # the master sent it, to a few µs, however late this process reads it), time.time()
     # between frames: both CLOCK_REALTIME (a step of the system clock would jump the plant)
     now_s = [time.time()]
-    sim = SimulatedCart(
-        bus, config.plant, args.x0, period, tuple(d.node_ids),  # type: ignore[arg-type]
-        SimDriveConfig(rated_torque_nm=d.rated_torque_nm, profile=d.profile,
-                       torque_constant_nm_per_a=d.torque_constant_nm_per_a),
-        time_source=lambda: now_s[0],  # each SYNC and idle tick: the periods elapsed
-        # the simulated cart has its motors mounted as the configuration says
-        mirrored=(d.polarity[0] == "reversed", d.polarity[1] == "reversed"),
-    )  # fmt: skip
-    sim.wall_clock_syncs = True  # each SYNC a deadline of the master's, stamped by the kernel
     last_frame_wall = last_heartbeat_wall = time.time()  # kernel receive times (wall clock)
     sent_emcy: list[tuple[float, int, bytes]] = []
     send = bus.send
@@ -107,7 +98,17 @@ def run_sim_drives(args: argparse.Namespace) -> int:
         if COB_EMCY_FIRST <= msg.arbitration_id <= COB_EMCY_LAST:  # reported after the frame
             sent_emcy.append((time.time(), msg.arbitration_id - 0x080, bytes(msg.data)))
 
+    # before the drives are made: their network binds the bus's send once
     bus.send = tapped_send  # type: ignore[method-assign]
+    sim = SimulatedCart(
+        bus, config.plant, args.x0, period, tuple(d.node_ids),  # type: ignore[arg-type]
+        SimDriveConfig(rated_torque_nm=d.rated_torque_nm, profile=d.profile,
+                       torque_constant_nm_per_a=d.torque_constant_nm_per_a),
+        time_source=lambda: now_s[0],  # each SYNC and idle tick: the periods elapsed
+        # the simulated cart has its motors mounted as the configuration says
+        mirrored=(d.polarity[0] == "reversed", d.polarity[1] == "reversed"),
+    )  # fmt: skip
+    sim.wall_clock_syncs = True  # each SYNC a deadline of the master's, stamped by the kernel
     stop = False
     state_asked = False
 
