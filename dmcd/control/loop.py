@@ -235,8 +235,9 @@ class ControlLoop:
         else:
             # a count stands for the interval [c, c+1): its centre is the unbiased position
             raw = (counts_a + counts_b + 1) * self.half_mpc
-            if self.declared_m is not None:  # set_position: these counts are at that place
-                self.offset_m = self.declared_m - raw
+            if self.declared_m is not None:  # set_position: the cart is at that place
+                # the cart's, not the motors': they lead it by F/2k under the last force
+                self.offset_m = self.declared_m - raw + self.compliance * self.force_n
                 self.declared_m = None
                 self.initialised = False  # the observer restarts at the new coordinate
             x = raw + self.offset_m

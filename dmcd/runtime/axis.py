@@ -598,7 +598,9 @@ class Axis:
         loop = self.loop
         loop.declare(x_m)  # to the next fresh counts: x_meas may be stale
         self.generation += 1
-        loop.cascade.reset()
+        # the integrator kept: the force that holds the cart does not depend on coordinates
+        # (zeroed, the motors of a cart stuck in friction spring back and the loop hunts for
+        # that force again, the reported position swinging ±3 µm for tens of cycles)
         self.homed = True
         return {"position": x_m, "homed": True}
 
