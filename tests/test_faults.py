@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import time
 from collections.abc import Iterator
 from dataclasses import replace
@@ -246,7 +247,10 @@ def test_an_encoder_jump_is_garbage_feedback(harness: Harness) -> None:
     detected(k, h)
     assert k == 1  # the README's table
     detail = faulted(h, "encoder_jump")
-    assert detail["cause"].startswith("an encoder jumped by (4096, 0) counts in 1 cycle(s)")
+    # the jump plus each motor's own step that cycle: the standstill hold's dither sweeps
+    # each encoder by at most a count a cycle (one count over half its 8-cycle period)
+    assert re.match(r"an encoder jumped by \(409[5-7], -?[01]\) counts in 1 cycle\(s\)",
+                    detail["cause"]), detail["cause"]  # fmt: skip
     assert detail["reaction"] == "off"
     h.recording("jumped")
     h.cycles(3)
