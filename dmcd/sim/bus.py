@@ -10,6 +10,7 @@ that a log of a lockstep run reads in simulated time (a virtual bus keeps it wit
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -99,3 +100,22 @@ class SimNetwork(canopen.Network):
         if sent is not None:
             sent(msg)
         self._bus.send(msg)
+
+
+def start_pump(run: Callable[[], None], stop: threading.Event, running: threading.Thread | None
+               ) -> threading.Thread:  # fmt: skip
+    """``run`` started in a background thread (the pump of simulated drives), ``stop`` clear."""
+    if running is not None:
+        raise RuntimeError("the background pump is already running")
+    stop.clear()
+    thread = threading.Thread(target=run, name="dmcd-sim-pump", daemon=True)
+    thread.start()
+    return thread
+
+
+def stop_pump(thread: threading.Thread, stop: threading.Event) -> None:
+    """Stop a pump that ``start_pump`` started: it notices ``stop`` within its poll."""
+    stop.set()
+    thread.join(timeout=2.0)
+    if thread.is_alive():
+        raise RuntimeError("the background pump did not stop within 2 s")

@@ -57,7 +57,7 @@ import can
 
 from dmcd.errors import ConfigError
 from dmcd.plant import Cart, CartParams
-from dmcd.sim.bus import SimClock, SimNetwork
+from dmcd.sim.bus import SimClock, SimNetwork, start_pump, stop_pump
 from dmcd.sim.channel import SimulatedChannel
 from dmcd.sim.config import NMT_OPERATIONAL, NMT_PRE_OPERATIONAL, SimDriveConfig
 from dmcd.sim.epos3 import SimulatedEpos3
@@ -441,11 +441,7 @@ class SimulatedCart:
         if self.channel is not None:
             self.channel.start_thread()
             return
-        if self._thread is not None:
-            raise RuntimeError("the background pump is already running")
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="dmcd-sim-pump", daemon=True)
-        self._thread.start()
+        self._thread = start_pump(self._run, self._stop, self._thread)
 
     def _run(self) -> None:
         recv = self.bus.recv
@@ -465,14 +461,9 @@ class SimulatedCart:
         if self.channel is not None:
             self.channel.stop_thread()
             return
-        thread = self._thread
-        if thread is None:
-            return
-        self._stop.set()
-        thread.join(timeout=2.0)
-        if thread.is_alive():
-            raise RuntimeError("the background pump did not stop within 2 s")
-        self._thread = None
+        if self._thread is not None:
+            stop_pump(self._thread, self._stop)
+            self._thread = None
 
     def close(self) -> None:
         """Stop the pump and detach from the network (the caller shuts the bus down)."""

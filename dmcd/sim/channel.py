@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING
 
 import can
 
+from dmcd.sim.bus import start_pump, stop_pump
 from dmcd.sim.virtual import LeanVirtualBus, put_unbounded
 
 if TYPE_CHECKING:
@@ -144,11 +145,7 @@ class SimulatedChannel:
 
     def start_thread(self) -> None:
         """Pump in a background thread (for a blocking master, e.g. canopen's SDO client)."""
-        if self._thread is not None:
-            raise RuntimeError("the background pump is already running")
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="dmcd-sim-pump", daemon=True)
-        self._thread.start()
+        self._thread = start_pump(self._run, self._stop, self._thread)
 
     def _run(self) -> None:
         drain = self.bus.drain
@@ -163,14 +160,9 @@ class SimulatedChannel:
 
     def stop_thread(self) -> None:
         """Stop the background pump (within about ``THREAD_POLL_S``); no-op if not running."""
-        thread = self._thread
-        if thread is None:
-            return
-        self._stop.set()
-        thread.join(timeout=2.0)
-        if thread.is_alive():
-            raise RuntimeError("the background pump did not stop within 2 s")
-        self._thread = None
+        if self._thread is not None:
+            stop_pump(self._thread, self._stop)
+            self._thread = None
 
     def close(self) -> None:
         """Stop the pump and every pair (the caller shuts the bus end down)."""
