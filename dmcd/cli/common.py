@@ -40,6 +40,16 @@ def finite_float(text: str) -> float:
     return value
 
 
+def add_config_options(parser: argparse.ArgumentParser, example: str | None = None) -> None:
+    """``--config FILE`` and ``--set KEY=VALUE`` (into ``overrides``), as every command that
+    reads a configuration takes them; ``example``: an override the help shows."""
+    parser.add_argument("--config", type=Path, metavar="FILE", help="YAML configuration file")
+    text = "override a configuration value by its dotted path (repeatable)"
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE",
+                        help=f"{text}, e.g. --set {example}" if example else text)  # fmt: skip
+
+
 def exit_status(exc: SystemExit) -> int:
     """The integer status argparse meant by a SystemExit."""
     code = exc.code

@@ -20,6 +20,7 @@ from dmcd.cli.common import (
     EXIT_OK,
     NEGATIVE_NUMBER,
     PLOT_SUFFIXES,
+    add_config_options,
     check_output,
     finite_float,
     load_config,
@@ -44,12 +45,7 @@ def add_identify_parser(commands: Any) -> None:
         ),
     )
     p._negative_number_matcher = NEGATIVE_NUMBER
-    p.add_argument("--config", type=Path, metavar="FILE", help="YAML configuration file")
-    p.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-        help="override a configuration value by its dotted path (repeatable), "
-        "e.g. --set plant.substeps=64",
-    )  # fmt: skip
+    add_config_options(p, "plant.substeps=64")
     p.add_argument(
         "--position", type=finite_float, metavar="X",
         help="the cart's position now in m (homes it, as set_position does); needed when "

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
+
+from dmcd.cli.common import add_config_options
 
 
 def add_run_parser(commands: Any) -> None:
@@ -19,11 +20,7 @@ def add_run_parser(commands: Any) -> None:
             "pairs on two virtual buses)."
         ),
     )
-    p.add_argument("--config", type=Path, metavar="FILE", help="YAML configuration file")
-    p.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-        help="override a configuration value by its dotted path (repeatable)",
-    )  # fmt: skip
+    add_config_options(p)
     p.add_argument("--socket", metavar="PATH", help="the command socket (default: see README)")
     p.set_defaults(handler=run_daemon, command_parser=p)
 

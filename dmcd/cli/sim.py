@@ -25,10 +25,9 @@ import json
 import signal
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
-from dmcd.cli.common import load_config
+from dmcd.cli.common import add_config_options, load_config
 
 COB_EMCY_FIRST, COB_EMCY_LAST = 0x081, 0x0FF  # EMCY: 0x080 + node id 1..127
 
@@ -45,8 +44,7 @@ def add_sim_parser(commands: Any) -> None:
     p.add_argument("--channel", required=True, metavar="GROUP|IFNAME",
                    help="udp_multicast: the IPv4 multicast group of the master, e.g. "
                    "239.74.163.2; ethercat: the interface (a veth peer)")  # fmt: skip
-    p.add_argument("--config", type=Path, metavar="FILE", help="YAML configuration file")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    add_config_options(p)
     p.add_argument("--from", dest="x0", type=float, default=0.0, metavar="X0",
                    help="the cart's start position in m (default 0)")  # fmt: skip
     p.add_argument("--fifo-priority", type=int, default=0, metavar="N",

@@ -20,6 +20,7 @@ from dmcd.cli.common import (
     EXIT_OK,
     NEGATIVE_NUMBER,
     PLOT_SUFFIXES,
+    add_config_options,
     check_output,
     finite_float,
     load_config,
@@ -43,16 +44,7 @@ def add_simulate_parser(commands: Any) -> None:
         ),
     )
     p._negative_number_matcher = NEGATIVE_NUMBER
-    p.add_argument("--config", type=Path, metavar="FILE", help="YAML configuration file")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a configuration value by its dotted path (repeatable), "
-        "e.g. --set split.eps_bw=0",
-    )
+    add_config_options(p, "split.eps_bw=0")
     p.add_argument(
         "--scenario",
         choices=sorted(SCENARIOS),
