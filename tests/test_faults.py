@@ -554,10 +554,45 @@ def test_a_real_cart_starts_not_homed_and_moves_after_set_position(tmp_path: Pat
         with pytest.raises(RpcError, match="set_position at your reference mark"):
             h.call("move", position=0.001)
         h.call("set_position", position=0.25)
-        h.cycles(5)
-        assert abs(h.status()["position"] - 0.25) < 1e-6
+        h.cycles(1)
+        assert abs(h.status()["position"] - 0.25) < 1e-9  # the declared place, exactly
+        h.cycles(4)
+        # then the instant reading of a cart that stands still: the standstill hold's dither
+        # sweeps each encoder by a count (0.77 µm on the mean) and the held force's
+        # deflection moves with it
+        assert abs(h.status()["position"] - 0.25) < 2e-6
         assert h.call("move", position=0.251)["to"] == 0.251
         h.until(lambda: h.status()["settled"], 3000)
+    finally:
+        h.close()
+
+
+def test_set_position_while_disabled_takes_no_wound_up_force_into_the_coordinate(
+    tmp_path: Path,
+) -> None:
+    """Disable, push the cart to the mark, set_position, enable: a homing by hand. The loop
+    keeps stepping while disabled and its integrator winds up towards the force limit
+    (hundreds of N: c·F ~ 0.2 mm), acting on nothing; none of it may go into the declared
+    coordinate (232 µm did). What is left is the motors' float in their backlash with the
+    torque off (their mean off the cart by up to half a gap, 0.1 mm here): declared while
+    holding, the coordinate is good to the micrometre (the not-homed test above)."""
+    h = Harness(tmp_path, [])
+    try:
+        h.cycles(300)
+        h.call("disable")
+        h.cycles(4000)
+        assert abs(h.daemon.axis.loop.force_n) > 100.0  # wound up meanwhile
+        h.call("set_position", position=0.01)
+        x_true = h.sim.cart.x_m
+        h.call("enable")  # in the same pause: the hold is the declared place, not x_meas
+        h.until(lambda: h.status()["state"] == "holding", 500)
+        h.cycles(500)
+        status = h.status()
+        moved = h.sim.cart.x_m - x_true
+        off = status["position"] - 0.01 - moved
+        print(f"declared with the torque off: the coordinate {off * 1e6:+.1f} µm off")
+        assert abs(off) < 0.1e-3 and abs(moved) < 0.1e-3, (off, moved)  # not 0.5 mm chased
+        assert status["state"] == "holding", status
     finally:
         h.close()
 

@@ -54,6 +54,11 @@ class Reference(Protocol):
     def sample(self, t: float) -> State: ...
 
 
+SKIP_LOAD_COULOMBS = 2.0
+"""The friction skip stands down when the integrator holds more than this many times the
+believed Coulomb force as the hold's window first fills: a load, not friction, holds it."""
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     """Which scheme runs, with its gains; all forces at the cart (docs/model.md §4)."""
@@ -168,6 +173,12 @@ class ControlLoop:
         self.moved_m = hold.moved_counts * mechanics.metres_per_count
         self.skip_n = hold.friction_skip_n_per_s * period_s  # per cycle
         self.coulomb_n = controller.feedforward.coulomb_n
+        # the skip assumes no steady load on the cart: it stands down until the next target
+        # when the integrator holds more than 2x Coulomb as the window first fills (no
+        # unloaded cart stuck in friction needs that; a load does, and the skip would drain
+        # the force that holds it). A load under ~2x Coulomb is not seen (README)
+        self.skip_off = False
+        self._skip_f0 = math.nan  # the integrator when this hold's window first filled
         self.vernier_on = False  # the averaged position is in use (with hysteresis ×2)
         self.dither_nm = 0.0  # this cycle's preload reduction
         self.offset_m = 0.0  # set_position: the coordinate the encoders' zero stands for
@@ -190,14 +201,27 @@ class ControlLoop:
         self.x_cart = x_cart
         self.declared_m = declared
 
-    def declare(self, x_m: float) -> None:
+    def declare(self, x_m: float, torque_on: bool = True) -> None:
         """set_position: the cart stands at ``x_m``. Applied to the next measurement's counts
-        (not to ``x_meas``, which may be stale after a fault or a reset), then held there."""
+        (not to ``x_meas``, which may be stale after a fault or a reset), then held there;
+        the hold's window starts again in the new coordinate.
+
+        ``torque_on``: the drives apply the loop's force, so the motors lead the cart by its
+        deflection and the integrator holds what holds the cart. Off (disabled, after a
+        reset): no force acts, and whatever the integrator wound up to meanwhile is nobody's
+        force: it goes, and the counts stand for the cart as they are."""
         self.declared_m = x_m
+        if not torque_on:
+            self.cascade.reset()
+            self.force_n = 0.0
+        if self.vernier is not None:
+            self.vernier.reset()
+        self.vernier_on = False
         self.hold(x_m)
 
     def hold(self, x_m: float) -> None:
         """Hold ``x_m`` (constant reference, its own target)."""
+        self._rearm_skip()
         self.reference = None
         self.target_m = x_m
         self.has_target = True
@@ -205,6 +229,7 @@ class ControlLoop:
 
     def follow(self, reference: Reference, t0_s: float, duration_s: float, target_m: float) -> None:
         """Follow a planned move that starts at ``t0_s`` and ends at ``target_m``."""
+        self._rearm_skip()
         self.reference = reference
         self.ref_t0_s = t0_s
         self.ref_end_s = t0_s + duration_s
@@ -302,6 +327,7 @@ class ControlLoop:
             elif self.vernier_on:
                 self.vernier_on = False
                 vernier.reset()
+                self._skip_f0 = math.nan
         if self.scheme == "ffpid":
             offset = self.ff.force_n(v_ref, a_ref)
             force = offset + self.ffpid.force_n(e_pos, v_ref - v_hat, a_ref - a_hat, offset, lim)
@@ -330,16 +356,30 @@ class ControlLoop:
             self._elapse(1)  # the one-period coefficients for the next cycle
         return tau_a, tau_b
 
+    def _rearm_skip(self) -> None:
+        """A new target: the friction skip may act again (its load evidence was for the last)."""
+        self.skip_off = False
+        self._skip_f0 = math.nan
+
     def _skip_friction(self, e_pos: float) -> None:
         """The cart still near the target: the P-PI integrator's force a step towards the
-        error's side, up to the believed Coulomb force (a stuck cart stays where it is)."""
+        error's side, up to the believed Coulomb force (a stuck cart stays where it is),
+        unless this target's hold has shown a steady load (``skip_off``)."""
+        if self.skip_off:
+            return
         pid = self.cascade.vel
         i = pid.i_term
+        c = self.coulomb_n
+        if self._skip_f0 != self._skip_f0:
+            self._skip_f0 = i
+            if abs(i) > SKIP_LOAD_COULOMBS * c:  # a load holds the cart there, not friction
+                self.skip_off = True
+                return
         if e_pos > 0.0:
-            if i < self.coulomb_n:
-                pid.i_term = min(self.coulomb_n, i + self.skip_n)
-        elif e_pos < 0.0 and i > -self.coulomb_n:
-            pid.i_term = max(-self.coulomb_n, i - self.skip_n)
+            if i < c:
+                pid.i_term = min(c, i + self.skip_n)
+        elif e_pos < 0.0 and i > -c:
+            pid.i_term = max(-c, i - self.skip_n)
 
     def _elapse(self, periods: int) -> None:
         """The blocks with memory of time cover ``periods`` periods in the next update."""

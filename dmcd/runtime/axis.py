@@ -324,7 +324,9 @@ class Axis:
         self.motion = "hold"
         self.track_guard = None
         loop = self.loop
-        if loop.initialised:
+        if loop.declared_m is not None:  # set_position not yet applied: x_meas is stale
+            loop.hold(loop.declared_m)
+        elif loop.initialised:
             loop.hold(loop.x_meas)
         else:  # no measurement since a restart: the next step holds where the cart is
             loop.reference = None
@@ -596,7 +598,10 @@ class Axis:
                                "set_position against a measurement that can be "
                                "trusted")  # fmt: skip
         loop = self.loop
-        loop.declare(x_m)  # to the next fresh counts: x_meas may be stale
+        # to the next fresh counts (x_meas may be stale). Torque off, the motors float in
+        # their backlash: the counts give the cart only to within the gaps, and the force
+        # the integrator wound up meanwhile acts on nothing
+        loop.declare(x_m, torque_on=self.state == "holding")
         self.generation += 1
         # the integrator kept: the force that holds the cart does not depend on coordinates
         # (zeroed, the motors of a cart stuck in friction spring back and the loop hunts for
