@@ -223,3 +223,26 @@ def test_hold_config_errors_name_the_field_and_range() -> None:
         ConfigError, match=re.escape("controller.hold needs controller.compliance_m_per_n")
     ):
         _loop("controller.compliance_m_per_n=0")
+    with pytest.raises(ConfigError, match=re.escape(
+        "controller.hold.sweep_counts 9: the dither (0.05522 N·m) must stay under the preload "
+        "split.eps_bw (0.05 N·m); at most 8 counts here"
+    )):  # fmt: skip
+        _loop("controller.hold.sweep_counts=9")
+    assert _loop("controller.hold.sweep_counts=8").vernier is not None
+
+
+def test_a_linear_scale_reading_ends_the_hold_and_its_window() -> None:
+    """Encoder samples in the window and then the scale (a cycle's fallback to the encoders
+    with ``position_source: scale``): the window goes, the next encoder cycle starts it
+    again, and its samples never mix with what the scale reads."""
+    loop = _loop("controller.position_source=scale", "drives.linear_scale_resolution_m=1e-7",
+                 "drives.bus=direct")
+    assert loop.vernier is not None
+    loop.hold(0.0)
+    for k in range(12):  # no scale reading: the encoders, the hold on, its window full
+        loop.step(k * 1e-3, 0, 0)
+    assert loop.vernier_on and loop.vernier.full
+    loop.step(12e-3, 0, 0, scale_m=0.0)
+    assert not loop.vernier_on and loop.vernier.filled == 0
+    loop.step(13e-3, 0, 0)
+    assert loop.vernier_on and loop.vernier.filled == 1

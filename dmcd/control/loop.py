@@ -168,6 +168,16 @@ class ControlLoop:
                 )
             per_m = 1.0 / (fpt * self.compliance)  # preload torque per metre of motor travel
             self.vernier = Vernier(hold, mechanics.metres_per_count, per_m)
+            per_count_nm = self.vernier.amplitude_nm / hold.sweep_counts
+            if self.vernier.amplitude_nm >= split.eps_bw:
+                # a dither the preload cannot give is dropped: the preload would jump
+                # between the full and the lowered one and the sweep would not average
+                most = math.ceil(split.eps_bw / per_count_nm) - 1
+                raise ConfigError(
+                    f"controller.hold.sweep_counts {hold.sweep_counts}: the dither "
+                    f"({self.vernier.amplitude_nm:.4g} N·m) must stay under the preload "
+                    f"split.eps_bw ({split.eps_bw:g} N·m); at most {most} counts here"
+                )
         self.near_m = hold.near_m
         # the dither moves the motors' mean by nothing: a count off the window's mean is motion
         self.moved_m = hold.moved_counts * mechanics.metres_per_count
@@ -328,6 +338,11 @@ class ControlLoop:
                 self.vernier_on = False
                 vernier.reset()
                 self._skip_f0 = math.nan
+        elif vernier is not None and self.vernier_on:
+            # a linear-scale reading: the window's encoder samples are not what it reads
+            self.vernier_on = False
+            vernier.reset()
+            self._skip_f0 = math.nan
         if self.scheme == "ffpid":
             offset = self.ff.force_n(v_ref, a_ref)
             force = offset + self.ffpid.force_n(e_pos, v_ref - v_hat, a_ref - a_hat, offset, lim)
