@@ -235,8 +235,11 @@ def test_a_linear_scale_reading_ends_the_hold_and_its_window() -> None:
     """Encoder samples in the window and then the scale (a cycle's fallback to the encoders
     with ``position_source: scale``): the window goes, the next encoder cycle starts it
     again, and its samples never mix with what the scale reads."""
-    loop = _loop("controller.position_source=scale", "drives.linear_scale_resolution_m=1e-7",
-                 "drives.bus=direct")
+    loop = _loop(
+        "controller.position_source=scale",
+        "drives.linear_scale_resolution_m=1e-7",
+        "drives.bus=direct",
+    )
     assert loop.vernier is not None
     loop.hold(0.0)
     for k in range(12):  # no scale reading: the encoders, the hold on, its window full
