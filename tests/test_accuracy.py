@@ -200,6 +200,7 @@ def test_the_hold_is_off_while_moving_and_without_a_preload() -> None:
     for k in range(20):
         loop.step(k * config.period_s, 0, 0)
         assert loop.dither_nm == 0.0 and not loop.vernier_on
+    assert _loop("controller.scheme=ffpid").vernier is None  # tuned with P-PI: worse there
     bare = _loop("split.eps_bw=0")
     assert bare.vernier is None
     bare.hold(0.0)

@@ -160,7 +160,9 @@ class ControlLoop:
         # the standstill hold (dmcd/control/vernier.py): needs the opposed preload to dither
         hold = controller.hold
         self.vernier: Vernier | None = None
-        if hold.enabled and split.enabled and split.eps_bw > 0.0:
+        # not under FF-PID: tuned with P-PI, the hold made FF-PID's 24 seeded moves worse
+        # (worst 2.67 against 1.50 µm, median 0.98 against 0.69; bench/accuracy_sweep.py)
+        if hold.enabled and split.enabled and split.eps_bw > 0.0 and controller.scheme != "ffpid":
             if not self.compliance > 0.0:
                 raise ConfigError(
                     "controller.hold needs controller.compliance_m_per_n > 0 (the motors'"
