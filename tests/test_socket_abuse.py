@@ -180,7 +180,15 @@ def running_daemon(tmp: Path) -> Iterator[Daemon]:
     try:
         wait_for_socket(proc, path, log)
         daemon = Daemon(proc, path)
-        time.sleep(0.5)  # past the start-up transient
+        # past the start-up transient, counted in the daemon's own cycles: the motors take
+        # up their backlash under the first preload and knock the cart (8.7 µm in
+        # lockstep), and the standstill hold brings it back onto its target within ~0.3 s
+        # (1000 cycles and settled: judged from where it came to rest, however the host
+        # scheduled the start)
+        deadline = time.monotonic() + 10.0
+        while not ((status := daemon.status())["cycle"]["cycles"] >= 1000 and status["settled"]):
+            assert time.monotonic() < deadline, f"not settled 10 s after start: {status}"
+            time.sleep(0.05)
         daemon.start = daemon.status()
         assert daemon.start["state"] == "holding", daemon.start
         daemon.fd_baseline = daemon.fds()
