@@ -170,10 +170,10 @@ class ControlLoop:
                 )
             per_m = 1.0 / (fpt * self.compliance)  # preload torque per metre of motor travel
             self.vernier = Vernier(hold, mechanics.metres_per_count, per_m)
-            per_count_nm = self.vernier.amplitude_nm / hold.sweep_counts
             if self.vernier.amplitude_nm >= split.eps_bw:
                 # a dither the preload cannot give is dropped: the preload would jump
                 # between the full and the lowered one and the sweep would not average
+                per_count_nm = self.vernier.amplitude_nm / hold.sweep_counts
                 most = math.ceil(split.eps_bw / per_count_nm) - 1
                 raise ConfigError(
                     f"controller.hold.sweep_counts {hold.sweep_counts}: the dither "
@@ -183,7 +183,8 @@ class ControlLoop:
         self.near_m = hold.near_m
         # the dither moves the motors' mean by nothing: a count off the window's mean is motion
         self.moved_m = hold.moved_counts * mechanics.metres_per_count
-        self.skip_n = hold.friction_skip_n_per_s * period_s  # per cycle
+        # per cycle; the P-PI integrator's only (P-PI-PI's outer integrator is another force)
+        self.skip_n = hold.friction_skip_n_per_s * period_s if controller.scheme == "ppi" else 0.0
         self.coulomb_n = controller.feedforward.coulomb_n
         # the skip assumes no steady load on the cart: it stands down until the next target
         # when the integrator holds more than 2x Coulomb as the window first fills (no
@@ -227,8 +228,7 @@ class ControlLoop:
             self.cascade.reset()
             self.force_n = 0.0
         if self.vernier is not None:
-            self.vernier.reset()
-        self.vernier_on = False
+            self._end_hold()
         self.hold(x_m)
 
     def hold(self, x_m: float) -> None:
@@ -321,10 +321,13 @@ class ControlLoop:
         e_pos = x_ref - x_cart
         dither = 0.0
         vernier = self.vernier
-        if vernier is not None and deflection != 0.0:
-            # standstill near the target: the dithered counts' one-period mean
+        if vernier is not None:
+            # standstill near the target, on the encoders (a linear-scale reading ends it:
+            # the window's encoder samples are not what the scale reads)
             near = self.near_m if not self.vernier_on else 2.0 * self.near_m
-            if settling and self.has_target and abs(self.target_m - x_cart) <= near:
+            if (deflection != 0.0 and settling and self.has_target
+                    and abs(self.target_m - x_cart) <= near):  # fmt: skip
+                # the dithered counts' one-period mean
                 self.vernier_on = True
                 x_avg = vernier.push(x_cart)
                 if abs(x_cart - x_avg) > self.moved_m:
@@ -333,18 +336,11 @@ class ControlLoop:
                     x_avg = vernier.push(x_cart)
                 if vernier.full:
                     e_pos = x_ref - x_avg
-                    if self.skip_n > 0.0 and self.scheme == "ppi":
+                    if self.skip_n > 0.0:
                         self._skip_friction(e_pos)
                 dither = vernier.dither_nm()
             elif self.vernier_on:
-                self.vernier_on = False
-                vernier.reset()
-                self._skip_f0 = math.nan
-        elif vernier is not None and self.vernier_on:
-            # a linear-scale reading: the window's encoder samples are not what it reads
-            self.vernier_on = False
-            vernier.reset()
-            self._skip_f0 = math.nan
+                self._end_hold()
         if self.scheme == "ffpid":
             offset = self.ff.force_n(v_ref, a_ref)
             force = offset + self.ffpid.force_n(e_pos, v_ref - v_hat, a_ref - a_hat, offset, lim)
@@ -372,6 +368,13 @@ class ControlLoop:
         if periods != 1:
             self._elapse(1)  # the one-period coefficients for the next cycle
         return tau_a, tau_b
+
+    def _end_hold(self) -> None:
+        """The averaged position out of use: its window and this hold's load evidence go."""
+        assert self.vernier is not None
+        self.vernier_on = False
+        self.vernier.reset()
+        self._skip_f0 = math.nan
 
     def _rearm_skip(self) -> None:
         """A new target: the friction skip may act again (its load evidence was for the last)."""

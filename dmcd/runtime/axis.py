@@ -598,14 +598,14 @@ class Axis:
                                "set_position against a measurement that can be "
                                "trusted")  # fmt: skip
         loop = self.loop
-        # to the next fresh counts (x_meas may be stale). Torque off, the motors float in
-        # their backlash: the counts give the cart only to within the gaps, and the force
-        # the integrator wound up meanwhile acts on nothing
+        # to the next fresh counts (x_meas may be stale). Holding, the integrator is kept:
+        # the force that holds the cart does not depend on coordinates (zeroed, the motors
+        # of a cart stuck in friction spring back and the loop hunts for it again, the
+        # position swinging ±3 µm). Torque off, the motors float in their backlash (the
+        # counts give the cart to within the gaps) and the force the integrator wound up
+        # meanwhile acts on nothing: it goes
         loop.declare(x_m, torque_on=self.state == "holding")
         self.generation += 1
-        # the integrator kept: the force that holds the cart does not depend on coordinates
-        # (zeroed, the motors of a cart stuck in friction spring back and the loop hunts for
-        # that force again, the reported position swinging ±3 µm for tens of cycles)
         self.homed = True
         return {"position": x_m, "homed": True}
 
