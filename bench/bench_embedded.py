@@ -38,12 +38,8 @@ import argparse
 import gc
 import hashlib
 import json
-import os
 import platform
-import signal
-import socket
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -184,47 +180,20 @@ def fingerprint() -> str:
 
 def daemon_run(root: Path) -> dict[str, Any]:
     """One run of the real daemon (see the module docstring): its status after the move."""
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "dmcd.sock"
-        env = {**os.environ, "PYTHONPATH": str(root), "PYTHONUNBUFFERED": "1"}
-        with (Path(tmp) / "stderr").open("wb") as err:
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "dmcd.cli", "run", "--socket", str(path),
-                 "--config", str(CONFIG_3AXIS), "--set", f"daemon.state_dir={tmp}/state"],
-                stdout=subprocess.DEVNULL, stderr=err, env=env, cwd=root,
-            )  # fmt: skip
+    from tests.test_daemon import Rpc, running
+
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        running(Path(tmp), "--config", str(CONFIG_3AXIS), "--set", f"daemon.state_dir={tmp}/state",
+                pythonpath=root) as (_, path),
+    ):  # fmt: skip
+        rpc = Rpc(path, timeout_s=60.0)
         try:
-            deadline = time.monotonic() + 60.0
-            while not path.exists():
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError((Path(tmp) / "stderr").read_text()[-2000:])
-                time.sleep(0.05)
-            with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
-                sock.settimeout(60.0)
-                sock.connect(str(path))
-                rpc = sock.makefile("rwb")
-                calls = iter(range(1, 1_000_000))
-
-                def call(method: str, **params: Any) -> dict[str, Any]:
-                    n = next(calls)
-                    rpc.write(json.dumps({"jsonrpc": "2.0", "id": n, "method": method,
-                                          "params": params}).encode() + b"\n")  # fmt: skip
-                    rpc.flush()
-                    while True:
-                        doc: dict[str, Any] = json.loads(rpc.readline())
-                        if doc.get("id") == n:
-                            return doc
-
-                call("move", positions={"x": 0.01, "y": 0.04, "z": -0.03})
-                settled = call("wait", until="settled", timeout=30)
-                status: dict[str, Any] = call("status")["result"]
+            rpc.call("move", positions={"x": 0.01, "y": 0.04, "z": -0.03})
+            settled = rpc.call("wait", until="settled", timeout=30)
+            status: dict[str, Any] = rpc.call("status")["result"]
         finally:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=10)
+            rpc.close()
     faults = {n: a.get("fault") for n, a in status["axes"].items() if a.get("fault")}
     return {"cycle": status["cycle"], "settled": "result" in settled, "faults": faults,
             "state": status["state"]}  # fmt: skip

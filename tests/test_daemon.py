@@ -61,10 +61,15 @@ class Rpc:
 
 
 @contextlib.contextmanager
-def running(tmp_path: Path, *args: str) -> Iterator[tuple[subprocess.Popen[bytes], Path]]:
-    """``dmcd run ARGS`` on a socket in ``tmp_path``, killed at the end if still running."""
+def running(
+    tmp_path: Path, *args: str, pythonpath: Path | None = None
+) -> Iterator[tuple[subprocess.Popen[bytes], Path]]:
+    """``dmcd run ARGS`` on a socket in ``tmp_path``, killed at the end if still running;
+    ``pythonpath``: the checkout whose dmcd runs (default: the installed one)."""
     path = tmp_path / "dmcd.sock"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    if pythonpath is not None:
+        env["PYTHONPATH"] = str(pythonpath)
     # stderr to a file, not a pipe: a pipe nobody drains fills up (64 KiB) mid-test
     with (tmp_path / "stderr").open("wb") as err:
         proc = subprocess.Popen(
